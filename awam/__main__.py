@@ -1,0 +1,5 @@
+import sys
+
+from awam.cli import main
+
+sys.exit(main())

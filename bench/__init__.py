@@ -1,0 +1,1 @@
+"""Latency and cost measurements, as ratios measured side by side in one run."""

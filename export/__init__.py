@@ -1,0 +1,1 @@
+"""Checkpoint -> ONNX bundle, and `awam verify`. Importing the package does not import torch."""

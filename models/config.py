@@ -1,0 +1,267 @@
+"""Named, JSON-serializable model presets.
+
+Every number that shapes the network, the video-noise level, the exits and the Gamma weights lives here,
+not in code. A config round-trips through `to_dict` / `from_dict` unchanged, and a checkpoint or a bundle
+manifest carries it verbatim.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+COMPONENTS = ("nc", "dac", "ddc", "ttc", "ep", "comf")
+"""Order of the scorer's six outputs and of every components vector in the project."""
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Wan2.2 DiT shape. head_dim = dim // num_heads; RoPE splits it into frame/row/column pair groups."""
+
+    dim: int
+    ffn_dim: int
+    num_heads: int
+    num_layers: int
+    in_dim: int
+    out_dim: int
+    patch_size: tuple[int, int, int] = (1, 2, 2)
+    text_len: int = 512
+    text_dim: int = 4096
+    freq_dim: int = 256
+    eps: float = 1e-6
+    rope_max_positions: int = 1024
+
+    @property
+    def head_dim(self) -> int:
+        return self.dim // self.num_heads
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Backbone camera input: width x height in pixels (multiples of 32), RGB, scaled to [-1, 1].
+
+    num_frames video frames (current + future at 2 Hz) map to 1 + (num_frames - 1) // vae_stride[0] latent
+    frames of size (height / 16, width / 16).
+    """
+
+    width: int
+    height: int
+    num_frames: int = 9
+    vae_stride: tuple[int, int, int] = (4, 16, 16)
+
+    @property
+    def latent_frames(self) -> int:
+        return 1 + (self.num_frames - 1) // self.vae_stride[0]
+
+    @property
+    def latent_hw(self) -> tuple[int, int]:
+        return self.height // self.vae_stride[1], self.width // self.vae_stride[2]
+
+
+@dataclass(frozen=True)
+class ImageEncoderConfig:
+    """Single-frame encoder. kind 'tiny-conv' (stride-16 conv stand-in) or 'wan2.2-vae' (not built yet)."""
+
+    kind: str
+    z_dim: int
+    channels: tuple[int, ...] = (16, 32, 48, 64)
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """Text context. kind 'tiny-transformer' (word/digit tokenizer + small encoder) or 'umt5-xxl' (external).
+
+    The encoder outputs [n_tokens, text_dim]; the backbone zero-pads it to text_len rows.
+    """
+
+    kind: str
+    n_tokens: int
+    width: int = 64
+    num_layers: int = 2
+    num_heads: int = 4
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """ReCogDrive-style action DiT at every exit (small preset: 8 x 48 = 384 wide, 16 layers)."""
+
+    width: int = 384
+    num_layers: int = 16
+    num_heads: int = 8
+    mlp_hidden: int = 1024
+    dit_output_dim: int = 512
+    horizon: int = 8
+    action_dim: int = 3
+    history_frames: int = 4
+    ego_status_dim: int = 8
+    train_steps: int = 100
+    ddim_timesteps: tuple[int, ...] = (80, 60, 40, 20, 0)
+    ddim_eta: float = 0.0
+    noise_clip: float = 1.0
+    min_sampling_std: float = 1e-4
+    # Min-max normalisation to [-1, 1] (NAVSIM statistics): x, y, heading.
+    norm_min: tuple[float, float, float] = (-1.57, -19.68, -1.67)
+    norm_range: tuple[float, float, float] = (66.74, 42.0, 3.53)
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """DINOv2-style ViT scorer. Input RGB width x height (multiples of patch), ImageNet-normalised.
+
+    The positional embedding has native_grid**2 patch rows and is bicubically interpolated once (hub
+    rule, interpolate_offset) to the fixed input grid.
+    """
+
+    width: int
+    height: int
+    embed_dim: int = 384
+    depth: int = 12
+    num_heads: int = 6
+    mlp_ratio: int = 4
+    patch: int = 14
+    native_grid: int = 37
+    interpolate_offset: float = 0.1
+    traj_hidden: int = 256
+    head_hidden: int = 256
+    eps: float = 1e-6
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Fixed video-noise level of the single conditional forward.
+
+    s_star is a 0-based index into the UniPC(shift 5) schedule of sampling_steps steps; timestep is the
+    truncated integer the model sees there (40 steps: index 17 -> 870, sigma 0.870948; the 1-based reading
+    of 17 would be index 16 -> 882). First-latent-frame tokens get t = 0, all others t = timestep.
+    """
+
+    s_star: int = 17
+    sampling_steps: int = 40
+    shift: float = 5.0
+    num_train_timesteps: int = 1000
+    index_base: int = 0
+    timestep: float = 870.0
+    sigma: float = 0.870948
+
+
+@dataclass(frozen=True)
+class GammaConfig:
+    """Q = 100 * prod(multiplicative) * sum(w_k * c_k) / sum(w_k)."""
+
+    multiplicative: tuple[str, ...] = ("nc", "dac", "ddc")
+    weighted: tuple[tuple[str, float], ...] = (("ep", 5.0), ("ttc", 5.0), ("comf", 2.0))
+
+
+@dataclass(frozen=True)
+class AWAMConfig:
+    name: str
+    backbone: BackboneConfig
+    camera: CameraConfig
+    image_encoder: ImageEncoderConfig
+    text: TextConfig
+    head: HeadConfig
+    scorer: ScorerConfig
+    exits: tuple[int, ...] = (5, 9, 15, 18, 22, 30)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    gamma: GammaConfig = field(default_factory=GammaConfig)
+    caption_speed_bands_mps: tuple[float, float, float] = (0.5, 3.0, 8.0)
+    caption_turn_threshold_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        exits = tuple(self.exits)
+        if not exits or list(exits) != sorted(set(exits)) or exits[0] < 1 or exits[-1] != self.backbone.num_layers:
+            raise ValueError(f"exits must be strictly increasing 1-based block counts ending at "
+                             f"{self.backbone.num_layers}, got {exits}")
+        if self.backbone.in_dim != self.image_encoder.z_dim:
+            raise ValueError("backbone.in_dim must equal image_encoder.z_dim")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "AWAMConfig":
+        """Rebuild from `to_dict` output; unknown or missing fields raise ValueError naming them."""
+        return _build(cls, data, "config")
+
+
+def _build(cls, data, where: str):
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}")
+    kwargs = {}
+    for name, f in fields.items():
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ValueError(f"{where}: missing field '{name}'")
+            continue
+        value = data[name]
+        sub = _NESTED.get((cls, name))
+        if sub is not None:
+            value = _build(sub, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            value = _tuplify(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _tuplify(value):
+    return tuple(_tuplify(v) if isinstance(v, list) else v for v in value)
+
+
+_NESTED = {
+    (AWAMConfig, "backbone"): BackboneConfig,
+    (AWAMConfig, "camera"): CameraConfig,
+    (AWAMConfig, "image_encoder"): ImageEncoderConfig,
+    (AWAMConfig, "text"): TextConfig,
+    (AWAMConfig, "head"): HeadConfig,
+    (AWAMConfig, "scorer"): ScorerConfig,
+    (AWAMConfig, "noise"): NoiseConfig,
+    (AWAMConfig, "gamma"): GammaConfig,
+}
+
+
+def tiny() -> AWAMConfig:
+    """CPU-trainable preset: 30 blocks of width 128 on a 256x128 camera (96 video tokens)."""
+    return AWAMConfig(
+        name="tiny",
+        backbone=BackboneConfig(dim=128, ffn_dim=384, num_heads=4, num_layers=30, in_dim=16, out_dim=16,
+                                text_len=32, text_dim=64, freq_dim=64, rope_max_positions=64),
+        camera=CameraConfig(width=256, height=128),
+        image_encoder=ImageEncoderConfig(kind="tiny-conv", z_dim=16, channels=(16, 24, 32, 48)),
+        text=TextConfig(kind="tiny-transformer", n_tokens=16, width=64, num_layers=2, num_heads=4),
+        head=HeadConfig(width=64, num_layers=4, num_heads=4, mlp_hidden=128, dit_output_dim=64),
+        scorer=ScorerConfig(width=224, height=112, embed_dim=96, depth=4, num_heads=3, native_grid=16,
+                            traj_hidden=64, head_hidden=64),
+    )
+
+
+def wan22_ti2v_5b() -> AWAMConfig:
+    """The paper's model: Wan2.2-TI2V-5B backbone, ReCogDrive small heads, DINOv2-S/14 scorer at 832x480."""
+    return AWAMConfig(
+        name="wan2.2-ti2v-5b",
+        backbone=BackboneConfig(dim=3072, ffn_dim=14336, num_heads=24, num_layers=30, in_dim=48, out_dim=48,
+                                text_len=512, text_dim=4096, freq_dim=256, eps=1e-6),
+        camera=CameraConfig(width=1280, height=704),
+        image_encoder=ImageEncoderConfig(kind="wan2.2-vae", z_dim=48),
+        text=TextConfig(kind="umt5-xxl", n_tokens=512),
+        head=HeadConfig(),
+        scorer=ScorerConfig(width=840, height=476),
+    )
+
+
+PRESETS = {"tiny": tiny, "wan2.2-ti2v-5b": wan22_ti2v_5b}
+
+
+def preset(name: str) -> AWAMConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset '{name}'; known: {', '.join(PRESETS)}") from None
