@@ -1,0 +1,204 @@
+"""Wan2.2 TI2V DiT backbone (reference `wan22_ti2v5b.md` §2-§3), state-dict compatible with `WanModel`.
+
+Shapes: B batch, L = F*H'*W' video tokens (frame-major), D = dim, n heads of width d = D/n.
+Differences from the official code that do not change the numbers it computes:
+- compact time modulation: the per-token timestep takes only two values (0 for the n_first tokens of the
+  first latent frame, t* for the rest), so the embeddings are two rows e [2, D] and e0 [2, 6, D] and every
+  block modulates the first n_first tokens with row 0 and the rest with row 1 (split + concat, L static);
+- RoPE with real fp32 cos/sin tables on interleaved pairs (see models/rope.py);
+- the sinusoid in fp32 with an exact angle reduction (see models/timestep.py);
+- attention is F.scaled_dot_product_attention, unmasked (the model needs no masks).
+The residual stream, modulation, gates and head are float32.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from models.config import BackboneConfig
+from models.rope import apply_rope, rope_tables
+from models.timestep import sinusoidal_embedding
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, n_first: int) -> torch.Tensor:
+    """x [B, L, D] * (1 + scale) + shift with row 0 of shift/scale [2, D] on the first n_first tokens."""
+    return torch.cat([x[:, :n_first] * (1 + scale[0]) + shift[0],
+                      x[:, n_first:] * (1 + scale[1]) + shift[1]], dim=1)
+
+
+def gate(x: torch.Tensor, g: torch.Tensor, n_first: int) -> torch.Tensor:
+    """x [B, L, D] * g with row 0 of g [2, D] on the first n_first tokens."""
+    return torch.cat([x[:, :n_first] * g[0], x[:, n_first:] * g[1]], dim=1)
+
+
+class RMSNorm(nn.Module):
+    """x * rsqrt(mean(x^2) + eps) * weight over the last dim, in fp32 (WanRMSNorm)."""
+
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x32 = x.float()
+        return (x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x) * self.weight
+
+
+class Attention(nn.Module):
+    """Multi-head attention with RMS-normalised q and k over the full width (before the head reshape).
+
+    Self-attention passes RoPE tables; cross-attention (keys from the text context) passes none.
+    """
+
+    def __init__(self, dim: int, num_heads: int, eps: float):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.o = nn.Linear(dim, dim)
+        self.norm_q = RMSNorm(dim, eps)
+        self.norm_k = RMSNorm(dim, eps)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor,
+                cos: torch.Tensor | None = None, sin: torch.Tensor | None = None) -> torch.Tensor:
+        heads = (self.num_heads, -1)
+        q = self.norm_q(self.q(x)).unflatten(-1, heads)  # [B, L, n, d]
+        k = self.norm_k(self.k(context)).unflatten(-1, heads)
+        v = self.v(context).unflatten(-1, heads)
+        if cos is not None:
+            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
+        return self.o(out.transpose(1, 2).flatten(2))
+
+
+class WanBlock(nn.Module):
+    """Self-attention (adaLN, gated, RoPE) -> cross-attention to text (norm3, ungated) -> FFN (adaLN, gated)."""
+
+    def __init__(self, cfg: BackboneConfig):
+        super().__init__()
+        dim = cfg.dim
+        self.norm1 = nn.LayerNorm(dim, eps=cfg.eps, elementwise_affine=False)
+        self.self_attn = Attention(dim, cfg.num_heads, cfg.eps)
+        self.norm3 = nn.LayerNorm(dim, eps=cfg.eps, elementwise_affine=True)
+        self.cross_attn = Attention(dim, cfg.num_heads, cfg.eps)
+        self.norm2 = nn.LayerNorm(dim, eps=cfg.eps, elementwise_affine=False)
+        self.ffn = nn.Sequential(nn.Linear(dim, cfg.ffn_dim), nn.GELU(approximate="tanh"),
+                                 nn.Linear(cfg.ffn_dim, dim))
+        self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
+
+    def forward(self, x, e0, n_first, context, cos, sin):
+        """x [B, L, D] fp32, e0 [2, 6, D], context [B, text_len, D], cos/sin [L, d/2] -> x [B, L, D]."""
+        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(1)
+        h = modulate(self.norm1(x), shift_sa, scale_sa, n_first)
+        x = x + gate(self.self_attn(h, h, cos, sin), gate_sa, n_first)
+        x = x + self.cross_attn(self.norm3(x), context)
+        h = modulate(self.norm2(x), shift_ff, scale_ff, n_first)
+        return x + gate(self.ffn(h), gate_ff, n_first)
+
+
+class VideoHead(nn.Module):
+    """adaLN (from the time embedding e, not e0) + Linear to prod(patch) * out_dim channels per token."""
+
+    def __init__(self, cfg: BackboneConfig):
+        super().__init__()
+        self.norm = nn.LayerNorm(cfg.dim, eps=cfg.eps, elementwise_affine=False)
+        self.head = nn.Linear(cfg.dim, cfg.out_dim * cfg.patch_size[0] * cfg.patch_size[1] * cfg.patch_size[2])
+        self.modulation = nn.Parameter(torch.randn(1, 2, cfg.dim) / cfg.dim**0.5)
+
+    def forward(self, x: torch.Tensor, e: torch.Tensor, n_first: int) -> torch.Tensor:
+        """x [B, L, D], e [2, D] -> [B, L, 192] (channels ordered (pt, ph, pw, c), c fastest)."""
+        shift, scale = (self.modulation + e[:, None, :]).unbind(1)  # each [2, D]
+        return self.head(modulate(self.norm(x), shift, scale, n_first))
+
+
+class WanBackbone(nn.Module):
+    """The Wan2.2 DiT, runnable block range by block range so planning can stop at an exit and resume."""
+
+    def __init__(self, cfg: BackboneConfig):
+        super().__init__()
+        self.cfg = cfg
+        dim = cfg.dim
+        self.patch_embedding = nn.Conv3d(cfg.in_dim, dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.text_embedding = nn.Sequential(nn.Linear(cfg.text_dim, dim), nn.GELU(approximate="tanh"),
+                                            nn.Linear(dim, dim))
+        self.time_embedding = nn.Sequential(nn.Linear(cfg.freq_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.time_projection = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        self.blocks = nn.ModuleList([WanBlock(cfg) for _ in range(cfg.num_layers)])
+        self.head = VideoHead(cfg)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """The official init: Xavier-uniform Linears with zero bias, N(0, 0.02) embeddings, zero output head."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+        nn.init.xavier_uniform_(self.patch_embedding.weight.flatten(1))
+        nn.init.zeros_(self.patch_embedding.bias)
+        for seq in (self.text_embedding, self.time_embedding):
+            for module in seq:
+                if isinstance(module, nn.Linear):
+                    nn.init.normal_(module.weight, std=0.02)
+        nn.init.zeros_(self.head.head.weight)
+
+    def time_rows(self, timestep) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embeddings for t = 0 (row 0) and t = timestep (row 1): e [2, D], e0 [2, 6, D], fp32."""
+        device = self.patch_embedding.weight.device
+        t = torch.stack([torch.zeros((), device=device),
+                         torch.as_tensor(timestep, dtype=torch.float32, device=device).reshape(())])
+        e = self.time_embedding(sinusoidal_embedding(t, self.cfg.freq_dim))
+        return e, self.time_projection(e).unflatten(1, (6, self.cfg.dim))
+
+    def embed_text(self, context: torch.Tensor) -> torch.Tensor:
+        """Text-encoder output [B, n, text_dim], n <= text_len -> [B, text_len, D] (zero rows added first)."""
+        n = context.shape[1]
+        if n > self.cfg.text_len:
+            raise ValueError(f"text context has {n} rows, more than text_len = {self.cfg.text_len}")
+        return self.text_embedding(F.pad(context, (0, 0, 0, self.cfg.text_len - n)))
+
+    def patchify(self, latent: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
+        """Latent [B, C, F, H, W] -> tokens [B, L, D] (frame-major) and the token grid (F, H/2, W/2)."""
+        x = self.patch_embedding(latent)
+        grid = tuple(int(n) for n in x.shape[2:])
+        return x.flatten(2).transpose(1, 2), grid
+
+    def rope(self, grid: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """RoPE (cos, sin) tables float32 [L, head_dim/2] for a token grid, on the model's device."""
+        cos, sin = rope_tables(grid, self.cfg.head_dim, self.cfg.rope_max_positions)
+        device = self.patch_embedding.weight.device
+        return cos.to(device), sin.to(device)
+
+    def run_blocks(self, x, first_block: int, last_block: int, e0, n_first: int, context, cos, sin):
+        """Run blocks first_block+1 .. last_block (1-based), i.e. self.blocks[first_block:last_block].
+
+        x [B, L, D] is the hidden state after `first_block` blocks (the patch tokens for 0).
+        """
+        if not 0 <= first_block <= last_block <= len(self.blocks):
+            raise ValueError(f"block range ({first_block}, {last_block}] outside 0..{len(self.blocks)}")
+        for block in self.blocks[first_block:last_block]:
+            x = block(x, e0, n_first, context, cos, sin)
+        return x
+
+    def video_head(self, x, e, n_first: int, grid: tuple[int, int, int]) -> torch.Tensor:
+        """Hidden state [B, L, D] -> velocity [B, out_dim, F*pt, H'*ph, W'*pw] (unpatchified)."""
+        pt, ph, pw = self.cfg.patch_size
+        frames, rows, cols = grid
+        out = self.head(x, e, n_first).reshape(x.shape[0], frames, rows, cols, pt, ph, pw, self.cfg.out_dim)
+        out = out.permute(0, 7, 1, 4, 2, 5, 3, 6)  # b f h w p q r c -> b c f p h q w r
+        return out.reshape(x.shape[0], self.cfg.out_dim, frames * pt, rows * ph, cols * pw)
+
+    def forward(self, latent: torch.Tensor, timestep, context: torch.Tensor,
+                n_first: int | None = None) -> torch.Tensor:
+        """Velocity for latent [B, C, F, H, W] at `timestep`, text context [B, n, text_dim], all blocks.
+
+        n_first: tokens with t = 0; default one latent frame (image-to-video), 0 gives text-to-video.
+        """
+        x, grid = self.patchify(latent)
+        if n_first is None:
+            n_first = grid[1] * grid[2]
+        e, e0 = self.time_rows(timestep)
+        cos, sin = self.rope(grid)
+        x = self.run_blocks(x, 0, len(self.blocks), e0, n_first, self.embed_text(context), cos, sin)
+        return self.video_head(x, e, n_first, grid)
