@@ -1,0 +1,177 @@
+"""Read (and write, for tests and training) the official sharded safetensors layout of a Wan2.2 DiT.
+
+Layout: a directory with `diffusion_pytorch_model.safetensors.index.json`
+    {"metadata": {"total_size": <bytes>}, "weight_map": {"<key>": "<shard file name>", ...}}
+and the shard files beside it (or a single `diffusion_pytorch_model.safetensors` without an index).
+Everything read is untrusted: the index schema, shard paths (must stay inside the directory), the key sets
+(every listed key in its shard, no key in two shards, no unlisted key) and the dtypes are checked, and
+every error names the file and the problem. Nothing is unpickled.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path, PurePosixPath
+
+import torch
+import torch.nn as nn
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+INDEX_NAME = "diffusion_pytorch_model.safetensors.index.json"
+SINGLE_NAME = "diffusion_pytorch_model.safetensors"
+ALLOWED_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+MAX_INDEX_BYTES = 64 * 1024 * 1024
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file or directory that cannot be used as it is; the message names file and problem."""
+
+
+def _shard_path(directory: Path, name, index_path: Path) -> Path:
+    if not isinstance(name, str) or not name or "\\" in name or "\x00" in name:
+        raise CheckpointError(f"{index_path}: shard name {name!r} is not a plain file name")
+    pure = PurePosixPath(name)
+    if pure.is_absolute() or ".." in pure.parts or Path(name).is_absolute():
+        raise CheckpointError(f"{index_path}: shard path {name!r} leaves the checkpoint directory")
+    path = (directory / pure).resolve()
+    if not path.is_relative_to(directory.resolve()):
+        raise CheckpointError(f"{index_path}: shard path {name!r} resolves outside {directory}")
+    if not path.is_file():
+        raise CheckpointError(f"{index_path}: shard {name!r} does not exist in {directory}")
+    return path
+
+
+def read_index(directory: Path) -> tuple[dict[str, str], int | None]:
+    """weight_map {key: shard name} and metadata.total_size (None if absent) of a validated index."""
+    index_path = directory / INDEX_NAME
+    if index_path.stat().st_size > MAX_INDEX_BYTES:
+        raise CheckpointError(f"{index_path}: index larger than {MAX_INDEX_BYTES} bytes")
+    try:
+        index = json.loads(index_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise CheckpointError(f"{index_path}: not valid JSON ({error})") from None
+    if not isinstance(index, dict) or not isinstance(index.get("weight_map"), dict):
+        raise CheckpointError(f"{index_path}: expected an object with a 'weight_map' object")
+    unknown = sorted(set(index) - {"metadata", "weight_map"})
+    if unknown:
+        raise CheckpointError(f"{index_path}: unknown top-level field(s) {unknown}")
+    weight_map = index["weight_map"]
+    if not weight_map:
+        raise CheckpointError(f"{index_path}: weight_map is empty")
+    for key, shard in weight_map.items():
+        if not isinstance(shard, str):
+            raise CheckpointError(f"{index_path}: weight_map['{key}'] is not a file name")
+    metadata = index.get("metadata", {})
+    if not isinstance(metadata, dict):
+        raise CheckpointError(f"{index_path}: 'metadata' must be an object")
+    total = metadata.get("total_size")
+    if total is not None and (isinstance(total, bool) or not isinstance(total, int) or total < 0):
+        raise CheckpointError(f"{index_path}: metadata.total_size must be a non-negative integer")
+    return weight_map, total
+
+
+def _read_shard(path: Path, expected: set[str] | None) -> dict[str, torch.Tensor]:
+    try:
+        with safe_open(str(path), framework="pt") as shard:
+            keys = set(shard.keys())
+            if expected is not None:
+                missing, extra = sorted(expected - keys), sorted(keys - expected)
+                if missing:
+                    raise CheckpointError(f"{path}: lacks {len(missing)} key(s) the index assigns to it, "
+                                          f"e.g. {missing[:5]}")
+                if extra:
+                    raise CheckpointError(f"{path}: holds {len(extra)} key(s) the index does not assign to it, "
+                                          f"e.g. {extra[:5]}")
+            tensors = {key: shard.get_tensor(key) for key in sorted(keys)}
+    except CheckpointError:
+        raise
+    except Exception as error:  # safetensors raises its own error types for corrupt headers/offsets
+        raise CheckpointError(f"{path}: not a readable safetensors file ({error})") from None
+    for key, tensor in tensors.items():
+        if tensor.dtype not in ALLOWED_DTYPES:
+            raise CheckpointError(f"{path}: tensor '{key}' has dtype {tensor.dtype}, expected one of "
+                                  f"{[str(d) for d in ALLOWED_DTYPES]}")
+    return tensors
+
+
+def load_sharded_state_dict(directory) -> dict[str, torch.Tensor]:
+    """All tensors of a checkpoint directory (index + shards, or one single file), validated; CPU tensors."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"{directory}: not a directory")
+    if not (directory / INDEX_NAME).is_file():
+        single = directory / SINGLE_NAME
+        if single.is_file():
+            if not single.resolve().is_relative_to(directory.resolve()):
+                raise CheckpointError(f"{single}: resolves outside {directory}")
+            return _read_shard(single, None)
+        raise CheckpointError(f"{directory}: neither {INDEX_NAME} nor {SINGLE_NAME} found")
+    index_path = directory / INDEX_NAME
+    weight_map, total_size = read_index(directory)
+    by_shard: dict[str, set[str]] = {}
+    for key, shard in weight_map.items():
+        by_shard.setdefault(shard, set()).add(key)
+    paths = {shard: _shard_path(directory, shard, index_path) for shard in by_shard}
+    if len(set(paths.values())) != len(paths):
+        raise CheckpointError(f"{index_path}: two shard names refer to the same file")
+    state: dict[str, torch.Tensor] = {}
+    for shard in sorted(by_shard):
+        tensors = _read_shard(paths[shard], by_shard[shard])
+        duplicate = sorted(set(tensors) & set(state))
+        if duplicate:  # cannot happen with a consistent weight_map; kept as a guard
+            raise CheckpointError(f"{paths[shard]}: key(s) {duplicate[:5]} also stored in another shard")
+        state.update(tensors)
+    if total_size is not None:
+        actual = sum(t.numel() * t.element_size() for t in state.values())
+        if actual != total_size:
+            raise CheckpointError(f"{index_path}: metadata.total_size {total_size} != {actual} bytes of tensors")
+    return state
+
+
+def save_sharded_state_dict(state_dict: dict[str, torch.Tensor], directory, max_shard_bytes: int) -> list[str]:
+    """Write state_dict in the official layout, keys in order, a new shard when one would pass
+    max_shard_bytes; returns the shard file names. Used for tests and for exporting trained weights."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    groups: list[list[str]] = [[]]
+    size = 0
+    for key, tensor in state_dict.items():
+        nbytes = tensor.numel() * tensor.element_size()
+        if groups[-1] and size + nbytes > max_shard_bytes:
+            groups.append([])
+            size = 0
+        groups[-1].append(key)
+        size += nbytes
+    names = [f"diffusion_pytorch_model-{i + 1:05d}-of-{len(groups):05d}.safetensors" for i in range(len(groups))]
+    weight_map = {}
+    for name, keys in zip(names, groups):
+        save_file({k: state_dict[k].detach().contiguous().cpu() for k in keys}, str(directory / name))
+        weight_map.update({k: name for k in keys})
+    total = sum(t.numel() * t.element_size() for t in state_dict.values())
+    (directory / INDEX_NAME).write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map},
+                                                   indent=2), encoding="utf-8")
+    return names
+
+
+def check_state_dict(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Raise CheckpointError listing missing keys, unexpected keys and shape mismatches (if any)."""
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    mismatched = [f"{k}: {tuple(state_dict[k].shape)} in {source}, {tuple(v.shape)} in model"
+                  for k, v in expected.items() if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)]
+    problems = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
+        if items:
+            shown = "\n    ".join(items[:10]) + (f"\n    ... and {len(items) - 10} more" if len(items) > 10 else "")
+            problems.append(f"  {len(items)} {label}:\n    {shown}")
+    if problems:
+        raise CheckpointError(f"{source} does not fit {type(module).__name__}:\n" + "\n".join(problems))
+
+
+def load_into(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str = "checkpoint",
+              assign: bool = False) -> nn.Module:
+    """Strictly load state_dict into module after `check_state_dict`; assign=True for meta-built modules."""
+    check_state_dict(module, state_dict, source)
+    module.load_state_dict(state_dict, strict=True, assign=assign)
+    return module

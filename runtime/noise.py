@@ -1,0 +1,53 @@
+"""Every random draw of one plan, made explicit (docs/contracts.md, "Noise policy").
+
+The PyTorch reference and onnxruntime receive the same arrays, so a plan is reproducible from its seed.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+
+def video_noise_key() -> str:
+    return "video_noise"
+
+
+def head_noise_init_key(exit_block: int) -> str:
+    return f"head_noise_init/{int(exit_block)}"
+
+
+def head_noise_steps_key(exit_block: int) -> str:
+    return f"head_noise_steps/{int(exit_block)}"
+
+
+def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
+    """Noise for one plan from `AWAMConfig.to_dict()` and a seed, drawn with numpy.random.default_rng(seed).
+
+    Keys and draw order (each `rng.standard_normal(shape, dtype=float32)`):
+    1. "video_noise": [z, F_lat - 1, H/16, W/16], the future latent frames (z = image_encoder.z_dim,
+       F_lat = 1 + (num_frames - 1) // vae_stride[0], H, W the camera size, strides from camera.vae_stride);
+    2. for each exit e in config["exits"] order (1-based block counts, written in decimal):
+       "head_noise_init/<e>": [horizon, action_dim] (the DDIM start x_T), then
+       "head_noise_steps/<e>": [len(ddim_timesteps), horizon, action_dim] (used only where ddim_eta > 0).
+    """
+    try:
+        z_dim = int(config["image_encoder"]["z_dim"])
+        camera = config["camera"]
+        stride_t, stride_h, stride_w = (int(s) for s in camera["vae_stride"])
+        latent_frames = 1 + (int(camera["num_frames"]) - 1) // stride_t
+        h, w = int(camera["height"]) // stride_h, int(camera["width"]) // stride_w
+        head = config["head"]
+        traj_shape = (int(head["horizon"]), int(head["action_dim"]))
+        n_steps = len(head["ddim_timesteps"])
+        exits = [int(e) for e in config["exits"]]
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"config is not an AWAMConfig dict (missing or bad field: {error})") from None
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng(int(seed))
+    noise = {video_noise_key(): rng.standard_normal((z_dim, latent_frames - 1, h, w), dtype=np.float32)}
+    for exit_block in exits:
+        noise[head_noise_init_key(exit_block)] = rng.standard_normal(traj_shape, dtype=np.float32)
+        noise[head_noise_steps_key(exit_block)] = rng.standard_normal((n_steps, *traj_shape), dtype=np.float32)
+    return noise

@@ -1,0 +1,95 @@
+"""The text condition: caption from the ego history (paper appendix) and its word/digit tokenizer.
+
+Pure numpy + stdlib; the runtime calls it every frame and models' training code imports it, so both sides
+build the same prompt from the same code (docs/contracts.md, "Text").
+
+Caption template: "Vehicle {motion}{turn_info} at {speed:.1f} m/s in urban environment."
+- speed = |(vx, vy)| of the current (last) history row, m/s.
+- motion from speed and the bands (b0, b1, b2) = (0.5, 3, 8) m/s by default, lower bounds inclusive:
+  speed < b0 "stationary", b0 <= speed < b1 "slowly", b1 <= speed < b2 "cruising", speed >= b2 "fast".
+  (The band uses the unrounded speed, so 7.96 m/s reads "cruising at 8.0 m/s".)
+- turn_info: the historical lateral displacement is the y coordinate (left positive) of the current
+  position in the frame of the oldest history pose (x0, y0, psi0), i.e. sin(psi0)*x0 - cos(psi0)*y0 with
+  the oldest row given in the current frame. If it exceeds the threshold (0.3 m) in magnitude,
+  turn_info = " turning left" (positive) or " turning right" (negative); otherwise "". This reads a left
+  turn and a left lane change alike as "turning left".
+"""
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+
+import numpy as np
+
+DEFAULT_SPEED_BANDS_MPS = (0.5, 3.0, 8.0)
+DEFAULT_TURN_THRESHOLD_M = 0.3
+MOTIONS = ("stationary", "slowly", "cruising", "fast")
+
+PAD_ID = 0
+UNK_ID = 1
+_WORDS = ("vehicle", *MOTIONS, "turning", "left", "right", "at", "m/s", "in", "urban", "environment", ".",
+          *"0123456789")
+VOCAB = {word: index for index, word in enumerate(_WORDS, start=2)}
+"""Token id of every word the caption builder can produce; 0 is padding, 1 unknown."""
+VOCAB_SIZE = len(VOCAB) + 2
+_TOKEN_PATTERN = re.compile(r"m/s|[a-z]+|[0-9]|\.|\S+")
+
+
+def caption_params(config: Mapping) -> tuple[tuple[float, float, float], float]:
+    """(speed_bands_mps, turn_threshold_m) from an `AWAMConfig.to_dict()` (or any mapping with those keys)."""
+    try:
+        bands = tuple(float(b) for b in config["caption_speed_bands_mps"])
+        threshold = float(config["caption_turn_threshold_m"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"config lacks valid caption_speed_bands_mps / caption_turn_threshold_m: {error}") from None
+    return bands, threshold
+
+
+def lateral_displacement_m(ego_history: np.ndarray) -> float:
+    """y of the current position in the oldest pose's frame (left positive), metres."""
+    x0, y0, psi0 = (float(v) for v in ego_history[0, :3])
+    return float(np.sin(psi0) * x0 - np.cos(psi0) * y0)
+
+
+def build_caption(ego_history, config: Mapping | None = None, *,
+                  speed_bands_mps=None, turn_threshold_m=None) -> str:
+    """Caption for ego_history float [N >= 1, 7] (rows oldest -> current, columns x_m, y_m, heading_rad,
+    vx_mps, vy_mps, ax_mps2, ay_mps2 in the current frame).
+
+    Bands and threshold come from `config` (an AWAMConfig dict) or the keywords, else the paper defaults.
+    """
+    history = np.asarray(ego_history, dtype=np.float64)
+    if history.ndim != 2 or history.shape[0] < 1 or history.shape[1] != 7:
+        raise ValueError(f"ego_history must be [N, 7] (x, y, heading, vx, vy, ax, ay), got {history.shape}")
+    if not np.all(np.isfinite(history)):
+        raise ValueError("ego_history contains NaN or infinite values")
+    bands, threshold = DEFAULT_SPEED_BANDS_MPS, DEFAULT_TURN_THRESHOLD_M
+    if config is not None:
+        bands, threshold = caption_params(config)
+    bands = tuple(float(b) for b in (speed_bands_mps if speed_bands_mps is not None else bands))
+    threshold = float(turn_threshold_m if turn_threshold_m is not None else threshold)
+    if len(bands) != 3 or not 0 <= bands[0] <= bands[1] <= bands[2]:
+        raise ValueError(f"speed bands must be three increasing non-negative m/s values, got {bands}")
+
+    speed_mps = float(np.hypot(history[-1, 3], history[-1, 4]))
+    motion = MOTIONS[sum(speed_mps >= b for b in bands)]
+    lateral_m = lateral_displacement_m(history)
+    turn = ""
+    if abs(lateral_m) > threshold:
+        turn = " turning left" if lateral_m > 0 else " turning right"
+    return f"Vehicle {motion}{turn} at {speed_mps:.1f} m/s in urban environment."
+
+
+def split_words(caption: str) -> list[str]:
+    """Lower-cased words, 'm/s', '.' and single digits (a number becomes one token per character)."""
+    return _TOKEN_PATTERN.findall(caption.lower())
+
+
+def tokenize(caption: str, n_tokens: int) -> np.ndarray:
+    """int64 [n_tokens]: word ids, then PAD_ID; unknown words -> UNK_ID; truncated to n_tokens."""
+    if n_tokens < 1:
+        raise ValueError(f"n_tokens must be >= 1, got {n_tokens}")
+    ids = [VOCAB.get(word, UNK_ID) for word in split_words(caption)][:n_tokens]
+    out = np.full(n_tokens, PAD_ID, dtype=np.int64)
+    out[:len(ids)] = ids
+    return out
