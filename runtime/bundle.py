@@ -1,0 +1,255 @@
+"""Load and validate a bundle directory (docs/bundle.md) before any onnxruntime session exists.
+
+`load_bundle(path)` checks, in order: manifest.json (strict JSON, schema, exits vs config, graph table,
+contract IO names), manifest_sha256, then for every graph: its path and every external-data path stay in
+the bundle (relative, no '..', no symlink, link count 1), size and sha256 of the .onnx and of each listed
+external-data file, the ONNX file parsed from the hashed bytes without loading external data, every
+EXTERNAL tensor's location (any depth) listed for that graph and within its file, standard operator
+domains only, the opset, and the graph's IO signature (names, dtypes, shapes incl. symbolic dims, compared
+as strings, never evaluated) equal to the manifest's. Any failure raises `BundleError` naming the file.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Mapping
+
+from runtime import manifest as manifest_schema
+from runtime.onnx_inspect import default_opset, external_refs, io_signature, non_standard_domains, parse_model
+from runtime.paths import PathEscape, resolve_inside
+
+MANIFEST = "manifest.json"
+
+
+class BundleError(ValueError):
+    """A bundle that must not be run; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output: name, numpy dtype name, shape (int, dim-name str, or None)."""
+
+    name: str
+    dtype: str
+    shape: tuple
+
+    @property
+    def is_static(self) -> bool:
+        return all(isinstance(d, int) for d in self.shape)
+
+
+@dataclass(frozen=True)
+class FileSpec:
+    """A verified file: `rel` as written in the bundle, `path` absolute, its sha256 and size in bytes."""
+
+    rel: str
+    path: str
+    sha256: str
+    size: int
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    name: str
+    kind: str  # a key of runtime.manifest.GRAPH_IO
+    file: FileSpec
+    external_data: tuple[FileSpec, ...]
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    atol: float | None
+    rtol: float | None
+
+    def input(self, name: str) -> TensorSpec:
+        return next(t for t in self.inputs if t.name == name)
+
+    def output(self, name: str) -> TensorSpec:
+        return next(t for t in self.outputs if t.name == name)
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A validated bundle. `manifest` is read-only; `config()` returns a fresh dict of the model config."""
+
+    root: str
+    manifest: Mapping
+    manifest_sha256: str
+    exits: tuple[int, ...]
+    eta: float
+    graphs: Mapping[str, GraphSpec]
+
+    def config(self) -> dict:
+        return json.loads(json.dumps(_thaw(self.manifest["model"]["config"])))
+
+    def manifest_dict(self) -> dict:
+        return _thaw(self.manifest)
+
+    def segment(self, index: int) -> GraphSpec:
+        """Segment ending at exits[index]."""
+        previous = self.exits[index - 1] if index else 0
+        return self.graphs[manifest_schema.segment_name(previous, self.exits[index])]
+
+    def head(self, index: int) -> GraphSpec:
+        return self.graphs[manifest_schema.head_name(self.exits[index])]
+
+    @property
+    def text_graph(self) -> GraphSpec | None:
+        name = self.manifest["text"]["graph"]
+        return None if name is None else self.graphs[name]
+
+
+def _freeze(value):
+    if isinstance(value, dict):
+        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    return value
+
+
+def _thaw(value):
+    if isinstance(value, Mapping):
+        return {k: _thaw(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    return value
+
+
+def _sha256_file(path: str) -> tuple[str, int]:
+    digest = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+            size += len(chunk)
+    return digest.hexdigest(), size
+
+
+def _verified_file(root: str, rel: str, sha256: str, size: int, where: str, *, keep_bytes: bool = False):
+    """FileSpec (and the bytes, when asked) of a manifest-listed file after path, size and hash checks."""
+    try:
+        path = resolve_inside(root, rel)
+    except PathEscape as exc:
+        raise BundleError(f"{rel}: {exc} (listed in manifest.json {where})") from None
+    actual_size = os.path.getsize(path)
+    if actual_size != size:
+        raise BundleError(f"{rel}: size {actual_size} bytes != {size} in manifest.json {where}")
+    if keep_bytes:
+        with open(path, "rb") as handle:
+            raw = handle.read()
+        digest = hashlib.sha256(raw).hexdigest()
+    else:
+        raw = None
+        digest, _ = _sha256_file(path)
+    if digest != sha256:
+        raise BundleError(f"{rel}: sha256 {digest} != {sha256} in manifest.json {where} (file changed)")
+    return FileSpec(rel, path, sha256, size), raw
+
+
+def _tensor_specs(items: list[dict]) -> tuple[TensorSpec, ...]:
+    return tuple(TensorSpec(t["name"], t["dtype"], tuple(t["shape"])) for t in items)
+
+
+def _compare_io(rel: str, side: str, declared: list[dict], actual: list[dict]) -> None:
+    want = {t["name"]: t for t in declared}
+    have = {t["name"]: t for t in actual}
+    if set(want) != set(have):
+        raise BundleError(f"{rel}: graph {side} {sorted(have)} != manifest {sorted(want)}")
+    for name, spec in want.items():
+        got = have[name]
+        if got["dtype"] != spec["dtype"]:
+            raise BundleError(f"{rel}: {side[:-1]} '{name}' dtype {got['dtype']} != manifest {spec['dtype']}")
+        if got["shape"] is None or list(got["shape"]) != list(spec["shape"]):
+            raise BundleError(f"{rel}: {side[:-1]} '{name}' shape {got['shape']} != manifest {spec['shape']}")
+
+
+def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int) -> GraphSpec:
+    where = f"graphs.{name}"
+    graph_file, raw = _verified_file(root, spec["file"], spec["sha256"], spec["size"], where, keep_bytes=True)
+    rel = graph_file.rel
+    if not rel.endswith(".onnx"):
+        raise BundleError(f"{rel}: graph file must end in .onnx (manifest.json {where}.file)")
+    externals = []
+    by_location: dict[str, FileSpec] = {}
+    for i, entry in enumerate(spec.get("external_data") or []):
+        ext, _ = _verified_file(root, entry["file"], entry["sha256"], entry["size"], f"{where}.external_data[{i}]")
+        externals.append(ext)
+        by_location[ext.path] = ext
+    try:
+        model = parse_model(raw)
+    except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError and others
+        raise BundleError(f"{rel}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
+    graph_dir = os.path.dirname(graph_file.path)
+    for ref in external_refs(model):
+        if ref.problem:
+            raise BundleError(f"{rel}: external data of tensor '{ref.tensor}': {ref.problem}")
+        try:
+            path = resolve_inside(graph_dir, ref.location)  # graph_dir is itself inside the bundle
+        except PathEscape as exc:
+            raise BundleError(f"{rel}: external data location of tensor '{ref.tensor}': {exc}") from None
+        ext = by_location.get(path)
+        if ext is None:
+            raise BundleError(f"{rel}: tensor '{ref.tensor}' uses external file {ref.location!r}, which "
+                              f"manifest.json {where}.external_data does not list")
+        end = ref.offset + (ref.length or 0)
+        if end > ext.size or (ref.length is None and ref.offset > ext.size):
+            raise BundleError(f"{rel}: tensor '{ref.tensor}' reads bytes {ref.offset}..{end} of {ext.rel}, "
+                              f"which has {ext.size}")
+    domains = non_standard_domains(model)
+    if domains:
+        raise BundleError(f"{rel}: non-standard operator domains {domains} (custom ops are not allowed)")
+    model_opset = default_opset(model)
+    if model_opset != opset:
+        raise BundleError(f"{rel}: opset {model_opset} != manifest.json opset {opset}")
+    inputs, outputs = io_signature(model)
+    _compare_io(rel, "inputs", spec["inputs"], inputs)
+    _compare_io(rel, "outputs", spec["outputs"], outputs)
+    tol = spec.get("tolerance") or {}
+    return GraphSpec(name, kind, graph_file, tuple(externals), _tensor_specs(spec["inputs"]),
+                     _tensor_specs(spec["outputs"]), tol.get("atol"), tol.get("rtol"))
+
+
+def _check_shapes(graphs: dict[str, GraphSpec], exits: tuple[int, ...]) -> None:
+    """The hidden state has one static shape on every boundary (the runtime preallocates it)."""
+    hidden = graphs["prologue"].output("hidden")
+    if not hidden.is_static:
+        raise BundleError(f"{graphs['prologue'].file.rel}: output 'hidden' must have a static shape, "
+                          f"got {list(hidden.shape)}")
+    for graph in graphs.values():
+        for spec in [t for t in graph.inputs + graph.outputs if t.name in ("hidden", "hidden_out")]:
+            if spec.shape != hidden.shape or spec.dtype != hidden.dtype:
+                raise BundleError(f"{graph.file.rel}: '{spec.name}' is {spec.dtype}{list(spec.shape)}, the "
+                                  f"prologue's hidden is {hidden.dtype}{list(hidden.shape)}")
+
+
+def load_bundle(path: str | os.PathLike) -> Bundle:
+    """Validate the bundle at `path` completely and describe it; raises BundleError on any problem."""
+    root = os.path.realpath(os.fspath(path))
+    if not os.path.isdir(root):
+        raise BundleError(f"{path}: not a bundle directory (does not exist or is not a directory)")
+    try:
+        manifest_path = resolve_inside(root, MANIFEST)
+    except PathEscape as exc:
+        raise BundleError(f"{MANIFEST}: {exc}") from None
+    with open(manifest_path, "rb") as handle:
+        raw = handle.read(manifest_schema.MAX_MANIFEST_BYTES + 1)
+    try:
+        data = manifest_schema.parse_manifest_bytes(raw)
+    except ValueError as exc:
+        raise BundleError(f"{MANIFEST}: {exc}") from None
+    problems = manifest_schema.check_manifest(data)
+    if problems:
+        shown = "; ".join(problems[:8]) + (f"; and {len(problems) - 8} more" if len(problems) > 8 else "")
+        raise BundleError(f"{MANIFEST}: invalid manifest: {shown}")
+    digest = manifest_schema.canonical_sha256(data)
+    if digest != data["manifest_sha256"]:
+        raise BundleError(f"{MANIFEST}: manifest_sha256 {data['manifest_sha256']} does not match its content "
+                          f"({digest}); the manifest was edited without re-signing")
+    exits = tuple(data["exits"])
+    kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
+    graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
+    _check_shapes(graphs, exits)
+    return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,
+                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs))

@@ -1,0 +1,311 @@
+"""manifest.json of a bundle (schema version 1, docs/bundle.md): parse, check the schema, sign.
+
+`check_manifest(data)` returns a list of problems ("where: what"), empty when the manifest is valid. It
+checks types and required keys, the schema version, the exits against the model config, that the graph
+table holds exactly the graphs the exits imply, and that each graph's IO names are the contract names.
+It never evaluates a string from the manifest.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+
+SCHEMA_VERSION = 1
+FORMAT = "adaptive-wam-bundle"
+MAX_MANIFEST_BYTES = 16 * 1024 * 1024
+ALLOWED_DTYPES = frozenset({"float32", "float16", "int64", "int32", "uint8", "bool"})
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_DIM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_ +\-*/()]{0,63}$")
+
+# graph kind -> (input names, output names); docs/bundle.md "Graphs and their IO".
+GRAPH_IO = {
+    "text_encoder": (("token_ids",), ("text_context",)),
+    "image_encoder": (("image",), ("latent",)),
+    "prologue": (("latent", "video_noise", "text_context"), ("hidden", "e0", "context")),
+    "segment": (("hidden", "e0", "context"), ("hidden_out",)),
+    "head": (("hidden", "ego_status", "history", "noise_init", "noise_steps"), ("trajectory",)),
+    "scorer_image": (("image",), ("image_feature",)),
+    "scorer_traj": (("image_feature", "trajectories"), ("components",)),
+}
+
+
+def segment_name(previous_exit: int, exit_block: int) -> str:
+    return f"segment_{previous_exit}_{exit_block}"
+
+
+def head_name(exit_block: int) -> str:
+    return f"head_{exit_block}"
+
+
+def expected_graphs(exits: list[int], text_graph: str | None) -> dict[str, str]:
+    """Graph name -> kind for a bundle with these exits (and a text graph when the manifest names one)."""
+    names = {"image_encoder": "image_encoder", "prologue": "prologue",
+             "scorer_image": "scorer_image", "scorer_traj": "scorer_traj"}
+    if text_graph is not None:
+        names[text_graph] = "text_encoder"
+    previous = 0
+    for b in exits:
+        names[segment_name(previous, b)] = "segment"
+        names[head_name(b)] = "head"
+        previous = b
+    return names
+
+
+def canonical_sha256(manifest: dict) -> str:
+    """sha256 hex of the canonical JSON (sort_keys, no spaces) of every key except manifest_sha256."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def sign(manifest: dict) -> dict:
+    """Copy of `manifest` with manifest_sha256 re-computed (for tools that edit it, e.g. calibration)."""
+    out = dict(manifest)
+    out["manifest_sha256"] = canonical_sha256(out)
+    return out
+
+
+def parse_manifest_bytes(raw: bytes) -> dict:
+    """Strict JSON: UTF-8, an object at the top, no duplicate keys, no NaN/Infinity. Raises ValueError."""
+    if len(raw) > MAX_MANIFEST_BYTES:
+        raise ValueError(f"is {len(raw)} bytes, more than the {MAX_MANIFEST_BYTES} allowed")
+
+    def no_duplicates(pairs):
+        out = {}
+        for k, v in pairs:
+            if k in out:
+                raise ValueError(f"duplicate key {k!r}")
+            out[k] = v
+        return out
+
+    def no_constants(name):
+        raise ValueError(f"non-finite number {name}")
+
+    try:
+        data = json.loads(raw.decode("utf-8"), object_pairs_hook=no_duplicates, parse_constant=no_constants)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"is not UTF-8 ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"top level must be an object, got {type(data).__name__}")
+    return data
+
+
+class _Checker:
+    def __init__(self) -> None:
+        self.problems: list[str] = []
+
+    def fail(self, where: str, what: str) -> None:
+        self.problems.append(f"{where}: {what}")
+
+    def get(self, obj: dict, key: str, kinds, where: str, *, optional: bool = False, nullable: bool = False):
+        """obj[key] if present with one of `kinds` (bool never counts as a number); else record and None."""
+        here = f"{where}.{key}" if where else key
+        if key not in obj:
+            if not optional:
+                self.fail(here, "missing required key")
+            return None
+        value = obj[key]
+        if value is None and nullable:
+            return None
+        if not _is(value, kinds):
+            names = "/".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
+            self.fail(here, f"expected {names}, got {type(value).__name__}")
+            return None
+        return value
+
+
+def _is(value, kinds) -> bool:
+    kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if isinstance(value, bool):
+        return bool in kinds
+    if float in kinds and isinstance(value, int):
+        return True
+    return isinstance(value, kinds)
+
+
+def _check_number(c: _Checker, value, where: str, *, low=None, high=None) -> None:
+    if not _is(value, float) or not math.isfinite(value):
+        c.fail(where, f"expected a finite number, got {value!r}")
+    elif (low is not None and value < low) or (high is not None and value > high):
+        c.fail(where, f"{value!r} outside [{low}, {high}]")
+
+
+def _check_tensor_list(c: _Checker, items, where: str) -> list[dict]:
+    out = []
+    if not isinstance(items, list):
+        return out
+    seen = set()
+    for i, spec in enumerate(items):
+        here = f"{where}[{i}]"
+        if not isinstance(spec, dict):
+            c.fail(here, "expected an object")
+            continue
+        name = c.get(spec, "name", str, here)
+        dtype = c.get(spec, "dtype", str, here)
+        shape = c.get(spec, "shape", list, here)
+        if name in seen:
+            c.fail(here, f"duplicate tensor name {name!r}")
+        seen.add(name)
+        if dtype is not None and dtype not in ALLOWED_DTYPES:
+            c.fail(f"{here}.dtype", f"{dtype!r} not allowed (allowed: {', '.join(sorted(ALLOWED_DTYPES))})")
+        for j, dim in enumerate(shape or []):
+            if isinstance(dim, bool) or not (isinstance(dim, int) and dim >= 0
+                                             or isinstance(dim, str) and _DIM_NAME.match(dim)
+                                             or dim is None):
+                c.fail(f"{here}.shape[{j}]", f"expected a non-negative int or a dim name, got {dim!r}")
+        out.append(spec)
+    return out
+
+
+def _check_file_entry(c: _Checker, entry, where: str) -> None:
+    if not isinstance(entry, dict):
+        c.fail(where, "expected an object")
+        return
+    c.get(entry, "file", str, where)
+    digest = c.get(entry, "sha256", str, where)
+    size = c.get(entry, "size", int, where)
+    if digest is not None and not _HEX64.match(digest):
+        c.fail(f"{where}.sha256", "expected 64 lowercase hex digits")
+    if size is not None and size < 0:
+        c.fail(f"{where}.size", "must be >= 0")
+
+
+def check_manifest(data: dict) -> list[str]:
+    """Problems with a parsed manifest, each 'key.path: what is wrong'; [] when valid."""
+    c = _Checker()
+    version = c.get(data, "schema_version", int, "")
+    if version is not None and version != SCHEMA_VERSION:
+        c.fail("schema_version", f"unsupported version {version} (this runtime reads {SCHEMA_VERSION})")
+    fmt = c.get(data, "format", str, "")
+    if fmt is not None and fmt != FORMAT:
+        c.fail("format", f"expected {FORMAT!r}, got {fmt!r}")
+    digest = c.get(data, "manifest_sha256", str, "")
+    if digest is not None and not _HEX64.match(digest):
+        c.fail("manifest_sha256", "expected 64 lowercase hex digits")
+
+    model = c.get(data, "model", dict, "") or {}
+    config = c.get(model, "config", dict, "model") or {}
+    c.get(model, "source", str, "model")
+    backbone = c.get(config, "backbone", dict, "model.config") or {}
+    num_layers = c.get(backbone, "num_layers", int, "model.config.backbone")
+    config_exits = c.get(config, "exits", list, "model.config")
+
+    exits = c.get(data, "exits", list, "")
+    exits_ok = False
+    if exits is not None:
+        if not exits or not all(_is(e, int) for e in exits):
+            c.fail("exits", f"expected a non-empty list of ints, got {exits!r}")
+        elif exits != sorted(set(exits)) or exits[0] < 1:
+            c.fail("exits", f"must be strictly increasing 1-based block counts, got {exits}")
+        elif num_layers is not None and exits[-1] != num_layers:
+            c.fail("exits", f"last exit {exits[-1]} != model.config.backbone.num_layers {num_layers}")
+        elif config_exits is not None and list(config_exits) != exits:
+            c.fail("exits", f"{exits} differ from model.config.exits {config_exits}")
+        else:
+            exits_ok = True
+
+    video = c.get(data, "video_noise", dict, "") or {}
+    for key in ("s_star", "index_base", "sampling_steps"):
+        c.get(video, key, int, "video_noise")
+    for key in ("timestep", "sigma"):
+        if c.get(video, key, float, "video_noise") is not None:
+            _check_number(c, video[key], f"video_noise.{key}")
+
+    eta = c.get(data, "eta", dict, "") or {}
+    if c.get(eta, "value", float, "eta") is not None:
+        _check_number(c, eta["value"], "eta.value")
+    provenance = c.get(eta, "provenance", dict, "eta") or {}
+    c.get(provenance, "source", str, "eta.provenance")
+
+    gamma = c.get(data, "gamma", dict, "") or {}
+    components = ("nc", "dac", "ddc", "ttc", "ep", "comf")
+    mult = c.get(gamma, "multiplicative", list, "gamma") or []
+    for i, name in enumerate(mult):
+        if name not in components:
+            c.fail(f"gamma.multiplicative[{i}]", f"unknown component {name!r}")
+    weighted = c.get(gamma, "weighted", list, "gamma") or []
+    total = 0.0
+    for i, pair in enumerate(weighted):
+        if not (isinstance(pair, list) and len(pair) == 2 and pair[0] in components and _is(pair[1], float)
+                and math.isfinite(pair[1]) and pair[1] >= 0):
+            c.fail(f"gamma.weighted[{i}]", f"expected [component, weight >= 0], got {pair!r}")
+        else:
+            total += pair[1]
+    if weighted and total <= 0:
+        c.fail("gamma.weighted", "weights sum to zero")
+
+    pre = c.get(data, "preprocessing", dict, "") or {}
+    for part in ("backbone", "scorer"):
+        spec = c.get(pre, part, dict, "preprocessing") or {}
+        here = f"preprocessing.{part}"
+        for key in ("width", "height"):
+            v = c.get(spec, key, int, here)
+            if v is not None and not 1 <= v <= 16384:
+                c.fail(f"{here}.{key}", f"{v} outside [1, 16384]")
+        color = c.get(spec, "color", str, here)
+        if color is not None and color not in ("RGB", "BGR"):
+            c.fail(f"{here}.color", f"expected 'RGB' or 'BGR', got {color!r}")
+        interp = c.get(spec, "interpolation", str, here)
+        if interp is not None and interp != "area":
+            c.fail(f"{here}.interpolation", f"only 'area' is supported, got {interp!r}")
+        if part == "backbone":
+            scale = c.get(spec, "scale", str, here)
+            if scale is not None and scale != "x/127.5-1":
+                c.fail(f"{here}.scale", f"only 'x/127.5-1' is supported, got {scale!r}")
+        else:
+            for key in ("mean", "std"):
+                v = c.get(spec, key, list, here)
+                if v is not None and not (len(v) == 3 and all(_is(x, float) and math.isfinite(x) for x in v)):
+                    c.fail(f"{here}.{key}", f"expected 3 finite numbers, got {v!r}")
+                elif v is not None and key == "std" and min(v) <= 0:
+                    c.fail(f"{here}.std", "must be > 0")
+
+    text = c.get(data, "text", dict, "") or {}
+    text_graph = c.get(text, "graph", str, "text", nullable=True)
+    n_tokens = c.get(text, "n_tokens", int, "text")
+    if n_tokens is not None and not 1 <= n_tokens <= 4096:
+        c.fail("text.n_tokens", f"{n_tokens} outside [1, 4096]")
+    c.get(text, "tokenizer", str, "text")
+    c.get(text, "caption", dict, "text")
+
+    opset = c.get(data, "opset", int, "")
+    if opset is not None and opset < 17:
+        c.fail("opset", f"{opset} < 17")
+    c.get(data, "producer", dict, "")
+    c.get(data, "noise_policy", dict, "")
+    c.get(data, "latency_profile", dict, "", nullable=True)
+
+    graphs = c.get(data, "graphs", dict, "") or {}
+    if exits_ok and "graphs" in data:
+        expected = expected_graphs(exits, text_graph)
+        for name in sorted(set(expected) - set(graphs)):
+            c.fail(f"graphs.{name}", "missing (implied by the exits)")
+        for name in sorted(set(graphs) - set(expected)):
+            c.fail(f"graphs.{name}", "not a graph this bundle layout has")
+        for name, kind in expected.items():
+            spec = graphs.get(name)
+            if spec is None:
+                continue
+            here = f"graphs.{name}"
+            if not isinstance(spec, dict):
+                c.fail(here, "expected an object")
+                continue
+            _check_file_entry(c, spec, here)
+            for i, entry in enumerate(c.get(spec, "external_data", list, here, optional=True) or []):
+                _check_file_entry(c, entry, f"{here}.external_data[{i}]")
+            want_in, want_out = GRAPH_IO[kind]
+            for side, want in (("inputs", want_in), ("outputs", want_out)):
+                items = _check_tensor_list(c, c.get(spec, side, list, here), f"{here}.{side}")
+                names = tuple(t.get("name") for t in items)
+                if items and sorted(n for n in names if isinstance(n, str)) != sorted(want):
+                    c.fail(f"{here}.{side}", f"names {list(names)} != contract {list(want)}")
+            tol = c.get(spec, "tolerance", dict, here, optional=True)
+            if tol is not None:
+                for key in ("atol", "rtol"):
+                    if c.get(tol, key, float, f"{here}.tolerance") is not None:
+                        _check_number(c, tol[key], f"{here}.tolerance.{key}", low=0)
+    return c.problems
