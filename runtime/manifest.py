@@ -265,7 +265,9 @@ def check_manifest(data: dict) -> list[str]:
                     c.fail(f"{here}.std", "must be > 0")
 
     text = c.get(data, "text", dict, "") or {}
-    text_graph = c.get(text, "graph", str, "text", nullable=True)
+    text_graph = c.get(text, "graph", str, "text")
+    if text_graph is not None and text_graph != "text_encoder":
+        c.fail("text.graph", f"expected 'text_encoder' (prompt tables are not supported), got {text_graph!r}")
     n_tokens = c.get(text, "n_tokens", int, "text")
     if n_tokens is not None and not 1 <= n_tokens <= 4096:
         c.fail("text.n_tokens", f"{n_tokens} outside [1, 4096]")

@@ -1,0 +1,259 @@
+"""`Runtime.plan`: Algorithm 1 (docs/contracts.md) on one frame with onnxruntime only.
+
+Per frame: preprocess (opencv), caption -> text context (cached per caption string), image encoder,
+prologue, scorer image feature (once), then per exit in order only the segment not yet run, that exit's
+head and the scorer; the tie rule and the stop rule are those of models.planner.select_adaptive.
+Randomness is explicit: `runtime.noise.draw_plan_noise(config, seed)` unless the caller passes `noise`.
+Timings (ms) use the stage names of the contract: 'preprocess', 'text', 'image_encoder', 'prologue',
+'scorer_image', per attempted exit 'segment@L', 'head@L', 'scorer_traj@L'.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from runtime.bundle import Bundle
+from runtime.gamma import Gamma
+from runtime.noise import draw_plan_noise, head_noise_init_key, head_noise_steps_key, video_noise_key
+from runtime.preprocess import preprocess
+from runtime.session import StageRunner
+from runtime.text import build_caption, tokenize
+
+MODES = ("adaptive", "fixed", "full", "trace")
+COMMANDS = ("left", "straight", "right", "unknown")
+
+
+@dataclass(frozen=True)
+class ExitAttempt:
+    exit: int
+    trajectory: np.ndarray
+    """[8, 3] float32 (x_m, y_m, heading_rad), current rear-axle frame."""
+    components: np.ndarray
+    """[6] float32, order nc, dac, ddc, ttc, ep, comf."""
+    q: float
+    """100 * Gamma(components), points."""
+
+
+@dataclass
+class PlanResult:
+    trajectory: np.ndarray
+    """[8, 3] float32 of the selected exit."""
+    exit_block: int
+    """The exit where computation stopped (the last attempted)."""
+    selected_exit: int
+    """The exit whose trajectory is returned."""
+    attempts: list[ExitAttempt]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    total_ms: float = 0.0
+    deadline_hit: bool = False
+    """True when a deadline stopped the planner before it would have stopped by eta."""
+    caption: str = ""
+
+    @property
+    def q(self) -> float:
+        return next(a.q for a in self.attempts if a.exit == self.selected_exit)
+
+
+def head_inputs(ego_history: np.ndarray, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ego_status [8] = command, velocity, acceleration of the current row; history [12] = (x, y, heading)
+    of the 4 rows, oldest first), float32 (docs/contracts.md)."""
+    ego_status = np.concatenate([command, ego_history[-1, 3:5], ego_history[-1, 5:7]]).astype(np.float32)
+    return ego_status, ego_history[:, :3].reshape(12).astype(np.float32)
+
+
+def _check_frame(ego_history, command) -> tuple[np.ndarray, np.ndarray]:
+    ego_history = np.asarray(ego_history, dtype=np.float32)
+    command = np.asarray(command, dtype=np.float32)
+    if ego_history.shape != (4, 7):
+        raise ValueError(f"ego_history must be [4, 7] (x, y, heading, vx, vy, ax, ay), got {ego_history.shape}")
+    if command.shape != (4,):
+        raise ValueError(f"command must be one-hot [4] (left, straight, right, unknown), got {command.shape}")
+    if not (np.all(np.isfinite(ego_history)) and np.all(np.isfinite(command))):
+        raise ValueError("ego_history and command must be finite")
+    return ego_history, command
+
+
+def command_one_hot(name: str) -> np.ndarray:
+    if name not in COMMANDS:
+        raise ValueError(f"command must be one of {COMMANDS}, got {name!r}")
+    out = np.zeros(4, dtype=np.float32)
+    out[COMMANDS.index(name)] = 1.0
+    return out
+
+
+class LatencyProfile:
+    """Predicted cost (ms) of each stage for the deadline rule.
+
+    From manifest['latency_profile']['stages_ms'] ({stage key: ms}, keys as in PlanResult.timings_ms)
+    when present; stages it lacks fall back to the last time this runtime measured them, else 0.
+    """
+
+    def __init__(self, manifest_profile: Mapping | None) -> None:
+        stages = (manifest_profile or {}).get("stages_ms") or {}
+        self._fixed = {str(k): float(v) for k, v in stages.items() if isinstance(v, (int, float))}
+        self._observed: dict[str, float] = {}
+
+    def observe(self, timings_ms: Mapping[str, float]) -> None:
+        self._observed.update(timings_ms)
+
+    def cost_ms(self, stage: str) -> float:
+        return self._fixed.get(stage, self._observed.get(stage, 0.0))
+
+
+class Runtime:
+    """A bundle's sessions, ready to plan frames. Not thread-safe (the bound buffers are shared)."""
+
+    def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
+                 inter_op_threads: int | None = None, deterministic: bool = True,
+                 text_cache_size: int = 256) -> None:
+        self.bundle = bundle
+        self.config = bundle.config()
+        self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic)
+        self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])
+        self.preprocessing = bundle.manifest["preprocessing"]
+        self.n_tokens = int(bundle.manifest["text"]["n_tokens"])
+        self.latency = LatencyProfile(bundle.manifest["latency_profile"])
+        self._text_cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._text_cache_size = int(text_cache_size)
+        store = self.runner.store
+        self._noise_shapes = {video_noise_key(): store.shape("video_noise")}
+        for b in bundle.exits:
+            self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
+            self._noise_shapes[head_noise_steps_key(b)] = store.shape(f"noise_steps@{b}")[1:]
+
+    # -- per-frame pieces ------------------------------------------------------------------------------
+
+    def _text(self, caption: str) -> None:
+        store = self.runner.store
+        cached = self._text_cache.get(caption)
+        if cached is not None:
+            self._text_cache.move_to_end(caption)
+            store.write("text_context", cached)
+            return
+        store.write("token_ids", tokenize(caption, self.n_tokens)[None])
+        self.runner.run("text")
+        self._text_cache[caption] = store.read("text_context")
+        if len(self._text_cache) > self._text_cache_size:
+            self._text_cache.popitem(last=False)
+
+    def _noise(self, seed: int | None, noise: Mapping | None) -> Mapping:
+        if noise is None:
+            if seed is None:
+                raise ValueError("plan needs a seed or an explicit noise dict")
+            return draw_plan_noise(self.config, seed)
+        for key, shape in self._noise_shapes.items():
+            if key not in noise:
+                raise ValueError(f"noise has no '{key}' (keys: {', '.join(sorted(noise))})")
+            value = np.asarray(noise[key])
+            if value.shape != tuple(shape) or value.dtype != np.float32:
+                raise ValueError(f"noise '{key}' is {value.dtype} {value.shape}, expected float32 {tuple(shape)}")
+        return noise
+
+    def _exits_to_decode(self, mode: str, exit: int | None) -> list[int]:
+        exits = self.bundle.exits
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode == "fixed":
+            if exit not in exits:
+                raise ValueError(f"fixed mode needs exit in {list(exits)}, got {exit}")
+            return [exit]
+        if exit is not None:
+            raise ValueError(f"exit is only for mode 'fixed' (mode is {mode!r})")
+        return [exits[-1]] if mode == "full" else list(exits)
+
+    def _exit_cost_ms(self, segments_run: int, exit_block: int) -> float:
+        """Predicted ms to decode and score `exit_block` when `segments_run` segments have run."""
+        exits = self.bundle.exits
+        cost = sum(self.latency.cost_ms(f"segment@{exits[k]}") for k in range(segments_run, exits.index(exit_block) + 1))
+        return cost + self.latency.cost_ms(f"head@{exit_block}") + self.latency.cost_ms(f"scorer_traj@{exit_block}")
+
+    # -- the frame ---------------------------------------------------------------------------------------
+
+    def plan(self, image_uint8_rgb: np.ndarray, ego_history, command, seed: int | None = 0,
+             noise: Mapping | None = None, mode: str = "adaptive", eta: float | None = None,
+             exit: int | None = None, deadline_ms: float | None = None) -> PlanResult:
+        """Plan one frame.
+
+        image_uint8_rgb: uint8 H x W x 3 RGB, any size. ego_history: [4, 7] (rows oldest -> current, x_m,
+        y_m, heading_rad, vx_mps, vy_mps, ax_mps2, ay_mps2, current rear-axle frame). command: one-hot [4]
+        (left, straight, right, unknown). seed / noise: see runtime.noise (noise wins when given).
+        mode: 'adaptive' (eta, default the manifest's), 'fixed' (exit), 'full', 'trace'.
+        deadline_ms: before each exit, if the elapsed time plus the exit's predicted cost (LatencyProfile)
+        would pass the deadline, stop and return the best so far with deadline_hit (the first exit decoded
+        always runs, flagged when predicted to overrun).
+        """
+        clock = time.perf_counter
+        start = clock()
+        to_decode = self._exits_to_decode(mode, exit)
+        if eta is None:
+            eta = self.bundle.eta
+        eta = float(eta)
+        if math.isnan(eta):
+            raise ValueError("eta is NaN")
+        stop_eta = eta if mode == "adaptive" else math.inf
+        if deadline_ms is not None and not (deadline_ms > 0 and math.isfinite(deadline_ms)):
+            raise ValueError(f"deadline_ms must be a positive finite number, got {deadline_ms}")
+        ego_history, command = _check_frame(ego_history, command)
+        noise = self._noise(seed, noise)
+        run, store = self.runner.run, self.runner.store
+        timings: dict[str, float] = {}
+
+        t = clock()
+        backbone_image, scorer_image = preprocess(image_uint8_rgb, self.preprocessing)
+        store.write("backbone_image", backbone_image)
+        store.write("scorer_image", scorer_image)
+        ego_status, history = head_inputs(ego_history, command)
+        store.write("ego_status", ego_status[None])
+        store.write("history", history[None])
+        store.write("video_noise", noise[video_noise_key()])
+        timings["preprocess"] = (clock() - t) * 1e3
+
+        t = clock()
+        caption = build_caption(ego_history, self.config)
+        self._text(caption)
+        timings["text"] = (clock() - t) * 1e3
+        for stage in ("image_encoder", "prologue", "scorer_image"):
+            t = clock()
+            run(stage)
+            timings[stage] = (clock() - t) * 1e3
+
+        attempts: list[ExitAttempt] = []
+        best: ExitAttempt | None = None
+        deadline_hit = False
+        segments_run = 0
+        exits = self.bundle.exits
+        for b in to_decode:
+            target = exits.index(b)
+            if deadline_ms is not None and (clock() - start) * 1e3 + self._exit_cost_ms(segments_run, b) > deadline_ms:
+                deadline_hit = True
+                if attempts:  # return the best so far; with none yet, the first exit runs regardless
+                    break
+            while segments_run <= target:  # only the blocks not yet run
+                key = f"segment@{exits[segments_run]}"
+                t = clock()
+                run(key)
+                timings[key] = (clock() - t) * 1e3
+                segments_run += 1
+            store.write(f"noise_init@{b}", noise[head_noise_init_key(b)][None])
+            store.write(f"noise_steps@{b}", noise[head_noise_steps_key(b)][None])
+            for key in (f"head@{b}", f"scorer_traj@{b}"):
+                t = clock()
+                run(key)
+                timings[key] = (clock() - t) * 1e3
+            components = store.read(f"components@{b}")[0]
+            attempt = ExitAttempt(b, store.read(f"trajectory@{b}")[0], components, self.gamma.q(components))
+            attempts.append(attempt)
+            if best is None or attempt.q > best.q:  # strictly greater: ties keep the earlier exit
+                best = attempt
+            if best.q >= stop_eta:
+                break
+        self.latency.observe(timings)
+        total_ms = (clock() - start) * 1e3
+        return PlanResult(trajectory=best.trajectory, exit_block=attempts[-1].exit, selected_exit=best.exit,
+                          attempts=attempts, timings_ms=timings, total_ms=total_ms, deadline_hit=deadline_hit,
+                          caption=caption)

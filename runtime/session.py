@@ -1,0 +1,170 @@
+"""onnxruntime sessions for a validated bundle, driven by a declarative stage table.
+
+Like onnxruntime-genai's decoder pipeline: every stage names its graph, which store entries feed its
+inputs and which receive its outputs. The store holds one preallocated OrtValue per entry on the
+provider's device; each stage's IOBinding is bound once at construction and reused for every frame, so
+the hidden state never leaves the device between segments. Host data enters only through
+`ValueStore.write` (an in-place copy into the bound buffer) and leaves only through `ValueStore.read`.
+
+Store keys: frame inputs `token_ids`, `backbone_image`, `scorer_image`, `video_noise`, `ego_status`,
+`history`, `noise_init@<exit>`, `noise_steps@<exit>`; intermediates `text_context`, `latent`, `e0`,
+`context`, `image_feature`; the hidden state ping-pongs between `hidden#0` and `hidden#1` (the prologue
+writes #0, segment k reads #(k % 2) and writes #((k + 1) % 2), head k reads what segment k wrote);
+results `trajectory@<exit>` [1, 8, 3] and `components@<exit>` [1, 6] (the scorer is bound with N = 1,
+reading the head's trajectory buffer directly).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnxruntime as ort
+
+from runtime.bundle import Bundle
+
+PROVIDER_DEVICES = {
+    "CPUExecutionProvider": "cpu",
+    "CUDAExecutionProvider": "cuda",
+    "TensorrtExecutionProvider": "cuda",
+    "ROCMExecutionProvider": "cuda",
+    "DmlExecutionProvider": "dml",
+}
+
+
+def device_for(providers: tuple) -> str:
+    """Device name for the buffers of the first (highest priority) provider."""
+    first = providers[0] if isinstance(providers[0], str) else providers[0][0]
+    if first not in PROVIDER_DEVICES:
+        raise ValueError(f"provider {first!r} has no known buffer device (known: {', '.join(PROVIDER_DEVICES)})")
+    return PROVIDER_DEVICES[first]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One graph call: `key` is its name in timings (e.g. 'prologue', 'segment@5')."""
+
+    key: str
+    graph: str
+    inputs: tuple[tuple[str, str], ...]   # (graph input name, store key)
+    outputs: tuple[tuple[str, str], ...]  # (graph output name, store key)
+
+
+def hidden_key(index: int) -> str:
+    return f"hidden#{index % 2}"
+
+
+def stage_table(bundle: Bundle) -> dict[str, Stage]:
+    """Every stage of a frame, in the order a full trace runs them."""
+    stages = [
+        Stage("text", "text_encoder", (("token_ids", "token_ids"),), (("text_context", "text_context"),)),
+        Stage("image_encoder", "image_encoder", (("image", "backbone_image"),), (("latent", "latent"),)),
+        Stage("prologue", "prologue",
+              (("latent", "latent"), ("video_noise", "video_noise"), ("text_context", "text_context")),
+              (("hidden", hidden_key(0)), ("e0", "e0"), ("context", "context"))),
+        Stage("scorer_image", "scorer_image", (("image", "scorer_image"),), (("image_feature", "image_feature"),)),
+    ]
+    for k, b in enumerate(bundle.exits):
+        stages += [
+            Stage(f"segment@{b}", bundle.segment(k).name,
+                  (("hidden", hidden_key(k)), ("e0", "e0"), ("context", "context")),
+                  (("hidden_out", hidden_key(k + 1)),)),
+            Stage(f"head@{b}", bundle.head(k).name,
+                  (("hidden", hidden_key(k + 1)), ("ego_status", "ego_status"), ("history", "history"),
+                   ("noise_init", f"noise_init@{b}"), ("noise_steps", f"noise_steps@{b}")),
+                  (("trajectory", f"trajectory@{b}"),)),
+            Stage(f"scorer_traj@{b}", "scorer_traj",
+                  (("image_feature", "image_feature"), ("trajectories", f"trajectory@{b}")),
+                  (("components", f"components@{b}"),)),
+        ]
+    return {s.key: s for s in stages}
+
+
+class ValueStore:
+    """Name-keyed OrtValues, preallocated on one device with static shapes (dynamic dims bound to 1)."""
+
+    def __init__(self, device: str, device_id: int = 0) -> None:
+        self.device, self.device_id = device, device_id
+        self._values: dict[str, ort.OrtValue] = {}
+        self._specs: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+
+    def declare(self, key: str, shape: tuple, dtype: str, where: str) -> None:
+        concrete = tuple(d if isinstance(d, int) else 1 for d in shape)
+        spec = (concrete, np.dtype(dtype))
+        if key in self._specs:
+            if self._specs[key] != spec:
+                raise ValueError(f"{where}: store entry '{key}' is {spec}, already declared as {self._specs[key]}")
+            return
+        self._specs[key] = spec
+        self._values[key] = ort.OrtValue.ortvalue_from_shape_and_type(list(concrete), spec[1], self.device,
+                                                                      self.device_id)
+
+    def value(self, key: str) -> ort.OrtValue:
+        return self._values[key]
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return self._specs[key][0]
+
+    def write(self, key: str, array: np.ndarray) -> None:
+        """Copy host `array` into the bound buffer (shape and dtype must match exactly)."""
+        shape, dtype = self._specs[key]
+        array = np.ascontiguousarray(array, dtype=dtype).reshape(shape)
+        self._values[key].update_inplace(array)
+
+    def read(self, key: str) -> np.ndarray:
+        """A host copy (the buffer is overwritten by the next frame)."""
+        return np.array(self._values[key].numpy(), copy=True)
+
+
+def session_options(intra_op_threads: int | None, inter_op_threads: int | None,
+                    deterministic: bool) -> ort.SessionOptions:
+    so = ort.SessionOptions()
+    if intra_op_threads is not None:
+        so.intra_op_num_threads = int(intra_op_threads)
+    if inter_op_threads is not None:
+        so.inter_op_num_threads = int(inter_op_threads)
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.use_deterministic_compute = bool(deterministic)
+    so.log_severity_level = 3
+    return so
+
+
+class StageRunner:
+    """Sessions for every graph of a bundle, the store, and one IOBinding per stage bound once."""
+
+    def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
+                 inter_op_threads: int | None = None, deterministic: bool = True) -> None:
+        self.providers = tuple(providers)
+        if not self.providers:
+            raise ValueError("providers must name at least one execution provider")
+        available = set(ort.get_available_providers())
+        for p in self.providers:
+            name = p if isinstance(p, str) else p[0]
+            if name not in available:
+                raise ValueError(f"execution provider {name!r} is not available "
+                                 f"(this onnxruntime has: {', '.join(sorted(available))})")
+        self.device = device_for(self.providers)
+        self.stages = stage_table(bundle)
+        options = session_options(intra_op_threads, inter_op_threads, deterministic)
+        self.sessions = {name: ort.InferenceSession(spec.file.path, options, providers=list(self.providers))
+                         for name, spec in bundle.graphs.items()}
+        self.store = ValueStore(self.device)
+        for stage in self.stages.values():
+            graph = bundle.graphs[stage.graph]
+            for graph_name, key in stage.inputs:
+                spec = graph.input(graph_name)
+                self.store.declare(key, spec.shape, spec.dtype, f"{graph.file.rel} input '{graph_name}'")
+            for graph_name, key in stage.outputs:
+                spec = graph.output(graph_name)
+                self.store.declare(key, spec.shape, spec.dtype, f"{graph.file.rel} output '{graph_name}'")
+        self._bindings = {}
+        for stage in self.stages.values():
+            binding = self.sessions[stage.graph].io_binding()
+            for graph_name, key in stage.inputs:
+                binding.bind_ortvalue_input(graph_name, self.store.value(key))
+            for graph_name, key in stage.outputs:
+                binding.bind_ortvalue_output(graph_name, self.store.value(key))
+            self._bindings[stage.key] = binding
+
+    def run(self, stage_key: str) -> None:
+        """Run one stage on the bound buffers (inputs must have been written or produced earlier)."""
+        self.sessions[self.stages[stage_key].graph].run_with_iobinding(self._bindings[stage_key])
