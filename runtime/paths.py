@@ -34,10 +34,12 @@ def resolve_inside(root: str, rel: object, *, must_exist: bool = True) -> str:
     root_real = os.path.realpath(root)
     joined = os.path.join(root_real, *parts)
     real = os.path.realpath(joined)
-    if os.path.commonpath([root_real, real]) != root_real:
-        raise PathEscape(f"path {rel!r} resolves outside {root_real}")
+    inside = os.path.commonpath([root_real, real]) == root_real
     if real != joined:
-        raise PathEscape(f"path {rel!r} goes through a symbolic link")
+        where = "inside" if inside else "outside"
+        raise PathEscape(f"path {rel!r} goes through a symbolic link (to {real}, {where} {root_real})")
+    if not inside:
+        raise PathEscape(f"path {rel!r} resolves outside {root_real}")
     if not must_exist:
         return joined
     try:

@@ -1,0 +1,238 @@
+"""A tampered bundle is refused by runtime.bundle.load_bundle, each time with a message naming the problem.
+
+Real files: a fake bundle with the real layout (runtime.fake_bundle) is written once, copied per test and
+tampered with on disk; re-signing (hash and manifest_sha256) isolates the one check under test.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from models.config import tiny
+from runtime.bundle import BundleError, load_bundle
+from runtime.fake_bundle import file_entry, write_fake_bundle, write_manifest
+
+EXTERNAL = "segment_0_5"
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("pristine") / "bundle")
+    write_fake_bundle(root, tiny().to_dict(), seed=0, external_data=(EXTERNAL,))
+    return root
+
+
+@pytest.fixture
+def bundle(pristine, tmp_path):
+    root = str(tmp_path / "bundle")
+    shutil.copytree(pristine, root)
+    return root
+
+
+def manifest_of(root):
+    with open(os.path.join(root, "manifest.json")) as handle:
+        return json.load(handle)
+
+
+def edit_manifest(root, edit):
+    data = manifest_of(root)
+    edit(data)
+    write_manifest(root, data)
+
+
+def rehash_graph(root, name):
+    """Re-record graph `name`'s file hash/size in the manifest after an edit of the .onnx file."""
+    def edit(data):
+        entry = data["graphs"][name]
+        entry.update(file_entry(root, entry["file"]))
+    edit_manifest(root, edit)
+
+
+def refused(root, *fragments):
+    with pytest.raises(BundleError) as info:
+        load_bundle(root)
+    message = str(info.value)
+    for fragment in fragments:
+        assert fragment in message, message
+    return message
+
+
+def test_pristine_bundle_loads(bundle):
+    loaded = load_bundle(bundle)
+    assert loaded.exits == tuple(tiny().exits)
+    assert loaded.graphs[EXTERNAL].external_data[0].rel == f"graphs/{EXTERNAL}.onnx.data"
+
+
+def test_changed_byte_in_graph(bundle):
+    path = os.path.join(bundle, "graphs", "head_9.onnx")
+    raw = bytearray(open(path, "rb").read())
+    raw[len(raw) // 2] ^= 0x01
+    open(path, "wb").write(bytes(raw))
+    refused(bundle, "graphs/head_9.onnx", "sha256", "file changed")
+
+
+def test_changed_byte_in_external_data(bundle):
+    path = os.path.join(bundle, "graphs", f"{EXTERNAL}.onnx.data")
+    raw = bytearray(open(path, "rb").read())
+    raw[7] ^= 0x80
+    open(path, "wb").write(bytes(raw))
+    refused(bundle, f"graphs/{EXTERNAL}.onnx.data", "sha256")
+
+
+def test_missing_graph_file(bundle):
+    os.remove(os.path.join(bundle, "graphs", "scorer_traj.onnx"))
+    refused(bundle, "graphs/scorer_traj.onnx", "does not exist")
+
+
+def test_graph_missing_from_manifest(bundle):
+    edit_manifest(bundle, lambda d: d["graphs"].pop("head_15"))
+    refused(bundle, "manifest.json", "graphs.head_15", "missing")
+
+
+@pytest.mark.parametrize("rel, reason", [("../outside.onnx", "'..' component"), ("/etc/passwd", "absolute"),
+                                         ("graphs/../../x.onnx", "'..' component")])
+def test_manifest_path_escaping(bundle, rel, reason):
+    edit_manifest(bundle, lambda d: d["graphs"]["head_5"].update(file=rel))
+    refused(bundle, rel, reason, "graphs.head_5")
+
+
+def test_manifest_path_symlink_to_outside(bundle, tmp_path):
+    outside = tmp_path / "outside.onnx"
+    shutil.copy(os.path.join(bundle, "graphs", "head_5.onnx"), outside)
+    os.remove(os.path.join(bundle, "graphs", "head_5.onnx"))
+    os.symlink(outside, os.path.join(bundle, "graphs", "head_5.onnx"))
+    refused(bundle, "graphs/head_5.onnx", "symbolic link")
+
+
+def test_manifest_path_hard_link(bundle, tmp_path):
+    os.link(os.path.join(bundle, "graphs", "head_5.onnx"), tmp_path / "alias.onnx")
+    refused(bundle, "graphs/head_5.onnx", "hard links")
+
+
+def set_external_location(root, location):
+    path = os.path.join(root, "graphs", f"{EXTERNAL}.onnx")
+    model = onnx.load(path, load_external_data=False)
+    changed = 0
+    for tensor in model.graph.initializer:
+        for kv in tensor.external_data:
+            if kv.key == "location":
+                kv.value = location
+                changed += 1
+    assert changed
+    onnx.save_model(model, path)
+    rehash_graph(root, EXTERNAL)
+
+
+@pytest.mark.parametrize("location, reason", [("../segment_0_5.onnx.data", "'..' component"),
+                                              ("/tmp/secret.data", "absolute"),
+                                              ("sub/../../secret.data", "'..' component")])
+def test_external_data_location_escaping(bundle, location, reason):
+    set_external_location(bundle, location)
+    refused(bundle, f"graphs/{EXTERNAL}.onnx", "external data location", reason)
+
+
+def test_external_data_symlink(bundle, tmp_path):
+    outside = tmp_path / "secret.data"
+    shutil.copy(os.path.join(bundle, "graphs", f"{EXTERNAL}.onnx.data"), outside)
+    os.symlink(outside, os.path.join(bundle, "graphs", "link.data"))
+    set_external_location(bundle, "link.data")
+    refused(bundle, f"graphs/{EXTERNAL}.onnx", "symbolic link")
+
+
+def test_external_data_not_listed_in_manifest(bundle):
+    shutil.copy(os.path.join(bundle, "graphs", f"{EXTERNAL}.onnx.data"), os.path.join(bundle, "graphs", "other.data"))
+    set_external_location(bundle, "other.data")
+    refused(bundle, f"graphs/{EXTERNAL}.onnx", "does not list")
+
+
+def test_external_data_in_nested_constant(bundle):
+    """An EXTERNAL tensor in a Constant attribute inside an If branch is found and refused."""
+    path = os.path.join(bundle, "graphs", "head_9.onnx")
+    model = onnx.load(path)
+    tensor = helper.make_tensor("hidden_secret", TensorProto.FLOAT, [4], [0.0] * 4)
+    tensor.ClearField("float_data")
+    tensor.data_location = TensorProto.EXTERNAL
+    tensor.external_data.add(key="location", value="../../../etc/passwd")
+    branch = helper.make_graph([helper.make_node("Constant", [], ["c"], value=tensor)], "branch", [],
+                               [helper.make_tensor_value_info("c", TensorProto.FLOAT, [4])])
+    model.graph.node.append(helper.make_node("If", ["cond"], ["unused"], then_branch=branch, else_branch=branch))
+    onnx.save_model(model, path)
+    rehash_graph(bundle, "head_9")
+    refused(bundle, "graphs/head_9.onnx", "hidden_secret", "'..' component")
+
+
+def test_bad_json(bundle):
+    with open(os.path.join(bundle, "manifest.json"), "a") as handle:
+        handle.write("{")
+    refused(bundle, "manifest.json", "not valid JSON")
+
+
+def test_duplicate_key(bundle):
+    with open(os.path.join(bundle, "manifest.json"), "w") as handle:
+        handle.write('{"schema_version": 1, "schema_version": 2}')
+    refused(bundle, "manifest.json", "duplicate key 'schema_version'")
+
+
+def test_missing_key(bundle):
+    edit_manifest(bundle, lambda d: d.pop("gamma"))
+    refused(bundle, "manifest.json", "gamma: missing required key")
+
+
+def test_wrong_type(bundle):
+    edit_manifest(bundle, lambda d: d["preprocessing"]["backbone"].update(width="256"))
+    refused(bundle, "manifest.json", "preprocessing.backbone.width: expected int, got str")
+
+
+def test_wrong_schema_version(bundle):
+    edit_manifest(bundle, lambda d: d.update(schema_version=2))
+    refused(bundle, "schema_version", "unsupported version 2")
+
+
+def test_exits_inconsistent_with_config(bundle):
+    edit_manifest(bundle, lambda d: d.update(exits=[5, 9, 15, 18, 30]))
+    refused(bundle, "exits", "differ from model.config.exits")
+
+
+def test_edited_without_resigning(bundle):
+    data = manifest_of(bundle)
+    data["eta"]["value"] = 0.0
+    with open(os.path.join(bundle, "manifest.json"), "w") as handle:
+        json.dump(data, handle)
+    refused(bundle, "manifest.json", "manifest_sha256", "without re-signing")
+
+
+def test_io_shape_mismatch(bundle):
+    edit_manifest(bundle, lambda d: d["graphs"]["segment_5_9"]["inputs"][0].update(shape=[1, 97, 128]))
+    refused(bundle, "graphs/segment_5_9.onnx", "input 'hidden' shape [1, 96, 128] != manifest [1, 97, 128]")
+
+
+def test_io_symbolic_dim_mismatch(bundle):
+    def edit(d):
+        spec = next(t for t in d["graphs"]["scorer_traj"]["inputs"] if t["name"] == "trajectories")
+        spec["shape"] = ["M", 8, 3]
+    edit_manifest(bundle, edit)
+    refused(bundle, "graphs/scorer_traj.onnx", "'trajectories' shape ['N', 8, 3] != manifest ['M', 8, 3]")
+
+
+def test_io_dtype_mismatch(bundle):
+    edit_manifest(bundle, lambda d: d["graphs"]["text_encoder"]["inputs"][0].update(dtype="int32"))
+    refused(bundle, "graphs/text_encoder.onnx", "'token_ids' dtype int64 != manifest int32")
+
+
+def test_io_name_not_the_contract(bundle):
+    edit_manifest(bundle, lambda d: d["graphs"]["head_5"]["outputs"][0].update(name="traj"))
+    refused(bundle, "graphs.head_5.outputs", "contract ['trajectory']")
+
+
+def test_custom_op_domain(bundle):
+    path = os.path.join(bundle, "graphs", "head_5.onnx")
+    model = onnx.load(path)
+    model.graph.node.append(helper.make_node("Evil", ["trajectory"], ["x"], domain="com.evil"))
+    onnx.save_model(model, path)
+    rehash_graph(bundle, "head_5")
+    refused(bundle, "graphs/head_5.onnx", "non-standard operator domains ['com.evil']")
