@@ -171,9 +171,10 @@ def write_eta(bundle_dir, choice: Choice, scored: ScoredTrace) -> str:
 def replay_deadline(scored: ScoredTrace, eta: float, deadline_ms: float, profile: dict, stat: str = "p95") -> dict:
     """Adaptive planning at `eta` under a per-frame deadline, replayed with measured times.
 
-    Rule (as the runtime's deadline mode): before exit j > first, if elapsed + predicted cost of exit j
-    (profile `stat` of segment + head + scorer_traj) > deadline, stop and return the best so far
-    (deadline hit). A miss is a replayed latency above the deadline.
+    Rule (runtime.planner.Runtime.plan): before each exit, if elapsed + predicted cost of the exit
+    (profile `stat` of segment + head + scorer_traj) > deadline, flag a deadline hit and return the best
+    so far (the first exit runs regardless). Elapsed here is the sum of measured stage times (the
+    runtime's clock adds its small bookkeeping). A miss is a replayed latency above the deadline.
     """
     trace, scores = scored.trace, scored.scores
     n, J = trace.q.shape
@@ -184,9 +185,10 @@ def replay_deadline(scored: ScoredTrace, eta: float, deadline_ms: float, profile
     for i in range(n):
         elapsed, best = common[i], None
         for j in range(J):
-            if j > 0 and elapsed + pred[j] > deadline_ms:
+            if elapsed + pred[j] > deadline_ms:
                 hit[i] = True
-                break
+                if j > 0:  # the first exit always runs (flagged), as in runtime.planner
+                    break
             elapsed += per_exit[i, j]
             if best is None or trace.q[i, j] > trace.q[i, best]:
                 best = j

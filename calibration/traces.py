@@ -20,7 +20,7 @@ VERSION = 1
 COMMON_STAGES = ("preprocess", "text", "image_encoder", "prologue", "scorer_image")
 """Stages run once per frame, before or beside the first exit (names of PlanResult.timings_ms)."""
 EXIT_STAGES = ("segment", "head", "scorer_traj")
-"""Stages run once per attempted exit; the runtime names them `<stage>/<exit>`."""
+"""Stages run once per attempted exit; the runtime names them `<stage>@<exit>` (PlanResult.timings_ms)."""
 
 
 class TraceError(ValueError):
