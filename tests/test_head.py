@@ -1,0 +1,210 @@
+"""Trajectory head: key table and size of the real preset, schedule, sinusoids, DDIM by hand, K/V caching."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.config import tiny, wan22_ti2v_5b
+from models.head import (DDIMStep, TrajectoryHead, cos_first_embedding, cosine_alphas_cumprod, ddim_steps,
+                         ddim_update, sin_first_embedding)
+
+
+def _head(eta: float = 0.0, seed: int = 0, randomize_adaln: bool = True) -> TrajectoryHead:
+    cfg = dataclasses.replace(tiny().head, ddim_eta=eta)
+    torch.manual_seed(seed)
+    head = TrajectoryHead(tiny().backbone.dim, cfg).eval()
+    if randomize_adaln:  # zero-init adaLN gates would hide the attention paths
+        with torch.no_grad():
+            for name, p in head.named_parameters():
+                if "adaLN_modulation" in name or "modulation_proj" in name:
+                    p.normal_(0, 0.05)
+    return head
+
+
+def _inputs(b: int = 2, L: int = 12, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    D = tiny().backbone.dim
+    return (torch.randn(b, L, D, generator=g), torch.randn(b, 8, generator=g), torch.randn(b, 12, generator=g),
+            torch.randn(b, 8, 3, generator=g), torch.randn(b, 5, 8, 3, generator=g))
+
+
+def test_real_preset_head_size_and_keys_match_recogdrive_small():
+    with torch.device("meta"):
+        head = TrajectoryHead(3072, wan22_ti2v_5b().head)
+    sd = head.state_dict()
+    dit_block = sum(v.numel() for k, v in sd.items() if k.startswith("model.transformer_blocks.0."))
+    dit = sum(v.numel() for k, v in sd.items() if k.startswith("model."))
+    proj = sum(v.numel() for k, v in sd.items() if k.startswith("proj."))
+    assert dit_block == 1_922_784  # reference §1
+    assert dit == 31_504_256
+    assert sum(v.numel() for v in sd.values()) - dit - proj == 2_234_755
+    assert tuple(sd["proj.weight"].shape) == (384, 3072)
+    expected = {
+        "his_traj_encoder.fc1.weight": (1024, 12), "his_traj_encoder.norm.weight": (1024,),
+        "his_traj_encoder.fc2.weight": (384, 1024), "ego_status_encoder.fc1.weight": (1024, 8),
+        "action_encoder.fc1.weight": (384, 3), "action_encoder.fc2.weight": (384, 768),
+        "action_encoder.fc3.weight": (384, 384), "position_embedding.weight": (8, 384),
+        "fusion_projector.weight": (384, 1152), "action_decoder.fc1.weight": (1024, 512),
+        "action_decoder.fc2.weight": (3, 1024),
+        "model.timestep_encoder.timestep_embedder.linear_1.weight": (384, 256),
+        "model.timestep_encoder.timestep_embedder.linear_2.weight": (384, 384),
+        "model.transformer_blocks.1.attn.to_k.weight": (384, 384),
+        "model.transformer_blocks.1.attn.q_norm.weight": (48,),
+        "model.transformer_blocks.1.attn.to_out.0.weight": (384, 384),
+        "model.transformer_blocks.15.ffn.w12.weight": (768, 384),
+        "model.transformer_blocks.15.ffn.w3.weight": (384, 384),
+        "model.transformer_blocks.15.adaLN_modulation.1.weight": (2304, 384),
+        "model.final_layer.norm_final.weight": (384,), "model.final_layer.linear.weight": (512, 384),
+        "model.final_layer.modulation_proj.1.weight": (768, 384),
+    }
+    for key, shape in expected.items():
+        assert tuple(sd[key].shape) == shape, key
+    assert not any(k.startswith("model.transformer_blocks.16.") for k in sd)
+
+
+def test_cosine_schedule_values():
+    abar = cosine_alphas_cumprod(100)
+    assert abar.shape == (100,)
+    for t, value in {0: 0.99937, 20: 0.88910, 40: 0.63252, 60: 0.32612, 80: 0.08515}.items():
+        assert abar[t] == pytest.approx(value, abs=5e-6), t
+    assert abar[99] < 1e-5 and np.all(np.diff(abar) < 0)
+
+
+def test_sinusoids_follow_their_two_conventions():
+    t = torch.tensor([0.0, 7.0, 80.0])
+    tn = t.numpy().astype(np.float64)[:, None]
+    j = np.arange(32)
+    sin_first = np.concatenate([np.sin(tn * np.exp(-math.log(1e4) * j / 32)),
+                                np.cos(tn * np.exp(-math.log(1e4) * j / 32))], axis=1)
+    np.testing.assert_allclose(sin_first_embedding(t, 64).numpy(), sin_first, atol=2e-5)
+    j = np.arange(128)
+    freqs = np.exp(-math.log(1e4) * j / 127)
+    cos_first = np.concatenate([np.cos(tn * freqs), np.sin(tn * freqs)], axis=1)
+    np.testing.assert_allclose(cos_first_embedding(t, 256).numpy(), cos_first, atol=2e-5)
+
+
+def test_ddim_step_matches_hand_computation():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(1, 8, 3)) * 0.9
+    eps = rng.normal(size=(1, 8, 3))
+    x[0, 0, 0], eps[0, 0, 0] = 0.9, -3.0  # x0 estimate far outside [-1, 1]: the clamp must act
+    n = rng.normal(size=(1, 8, 3)) * 2.0  # some entries beyond the +-1 noise clip
+    abar = cosine_alphas_cumprod(100)
+    a, ap, eta = abar[80], abar[60], 0.7
+    x0 = np.clip((x - np.sqrt(1 - a) * eps) / np.sqrt(a), -1, 1)
+    assert x0[0, 0, 0] == 1.0
+    e = (x - np.sqrt(a) * x0) / np.sqrt(1 - a)
+    sigma = eta * np.sqrt((1 - ap) / (1 - a) * (1 - a / ap))
+    expected = np.sqrt(ap) * x0 + np.sqrt(1 - ap - sigma ** 2) * e + max(sigma, 1e-4) * np.clip(n, -1, 1)
+
+    cfg = dataclasses.replace(tiny().head, ddim_eta=eta)
+    step = ddim_steps(cfg)[0]
+    assert (step.t, step.abar, step.abar_prev) == (80, a, ap)
+    assert step.sigma == pytest.approx(sigma, rel=1e-12)
+    out = ddim_update(torch.tensor(x, dtype=torch.float32), torch.tensor(eps, dtype=torch.float32), step,
+                      torch.tensor(n, dtype=torch.float32), noise_clip=1.0)
+    np.testing.assert_allclose(out.numpy(), expected, atol=1e-5)
+
+    deterministic = ddim_steps(dataclasses.replace(cfg, ddim_eta=0.0))
+    assert [s.std for s in deterministic] == [0.0] * 5
+    last = deterministic[-1]
+    assert (last.t, last.abar_prev) == (0, 1.0)
+    out = ddim_update(torch.tensor(x, dtype=torch.float32), torch.tensor(eps, dtype=torch.float32),
+                      DDIMStep(80, a, ap, 1e-10, 0.0), torch.tensor(n, dtype=torch.float32), 1.0)
+    np.testing.assert_allclose(out.numpy(), np.sqrt(ap) * x0 + np.sqrt(1 - ap - 1e-20) * e, atol=1e-5)
+
+
+def test_sample_equals_manual_ddim_loop_and_is_bounded():
+    head = _head(eta=0.5)
+    h, ego, hist, n0, ns = _inputs()
+    with torch.no_grad():
+        out = head.sample(h, ego, hist, n0, ns)
+        scene = head.encode_scene(h)
+        x = n0.double().numpy()
+        abar = cosine_alphas_cumprod(100)
+        ts = [80, 60, 40, 20, 0]
+        for i, t in enumerate(ts):
+            eps = head.denoise_step(torch.tensor(x, dtype=torch.float32), t, scene, ego, hist).double().numpy()
+            a, ap = abar[t], (abar[ts[i + 1]] if i < 4 else 1.0)
+            x0 = np.clip((x - np.sqrt(1 - a) * eps) / np.sqrt(a), -1, 1)
+            e = (x - np.sqrt(a) * x0) / np.sqrt(1 - a)
+            sigma = max(0.5 * np.sqrt((1 - ap) / (1 - a) * (1 - a / ap)), 1e-10)
+            x = (np.sqrt(ap) * x0 + np.sqrt(max(0.0, 1 - ap - sigma ** 2)) * e
+                 + max(sigma, 1e-4) * np.clip(ns[:, i].double().numpy(), -1, 1))
+    lo = np.array([-1.57, -19.68, -1.67])
+    expected = (np.clip(x, -1, 1) + 1) / 2 * np.array([66.74, 42.0, 3.53]) + lo
+    assert out.shape == (2, 8, 3) and out.dtype == torch.float32
+    np.testing.assert_allclose(out.numpy(), expected, atol=1e-4)
+    assert np.all(out.numpy() >= lo - 1e-4) and np.all(out.numpy() <= lo + [66.74, 42.0, 3.53] + 1e-4)
+
+
+def test_step_noise_is_used_only_when_eta_positive():
+    h, ego, hist, n0, ns = _inputs()
+    with torch.no_grad():
+        det = _head(eta=0.0)
+        assert torch.equal(det.sample(h, ego, hist, n0, ns), det.sample(h, ego, hist, n0, ns * 3 + 1))
+        sto = _head(eta=1.0)
+        assert not torch.allclose(sto.sample(h, ego, hist, n0, ns), sto.sample(h, ego, hist, n0, -ns))
+
+
+def test_scene_kv_computed_once_per_exit_and_scene_tokens_matter():
+    head = _head()
+    calls = {"proj": 0, "to_k_cross": 0, "to_q_cross": 0}
+
+    def counter(name):
+        def hook(*_):
+            calls[name] += 1
+        return hook
+    head.proj.register_forward_hook(counter("proj"))
+    for block in head.model.transformer_blocks:
+        if block.cross:
+            block.attn.to_k.register_forward_hook(counter("to_k_cross"))
+            block.attn.to_q.register_forward_hook(counter("to_q_cross"))
+    h, ego, hist, n0, ns = _inputs()
+    with torch.no_grad():
+        out = head.sample(h, ego, hist, n0, ns)
+        n_cross = head.cfg.num_layers // 2
+        assert calls == {"proj": 1, "to_k_cross": n_cross, "to_q_cross": 5 * n_cross}
+        # Same mean over the tokens, different tokens: only cross-attention can tell them apart.
+        perturbed = h + torch.randn_like(h)
+        perturbed = perturbed - perturbed.mean(dim=1, keepdim=True) + h.mean(dim=1, keepdim=True)
+        assert not torch.allclose(head.sample(perturbed, ego, hist, n0, ns), out)
+
+
+def test_training_loss_is_eps_mse_and_differentiable():
+    head = _head()
+    h, ego, hist, n0, _ = _inputs()
+    target = torch.tensor([[2.0 * k, 0.1 * k, 0.01 * k] for k in range(1, 9)]).expand(2, 8, 3)
+    t = torch.tensor([3, 71])
+    loss = head.training_loss(h, ego, hist, target, t, n0)
+    abar = head.alphas_cumprod[t][:, None, None]
+    x_t = abar.sqrt() * head.normalize(target) + (1 - abar).sqrt() * n0
+    eps = head.denoise_step(x_t, t, head.encode_scene(h), ego, hist)
+    assert loss.item() == pytest.approx(((eps - n0) ** 2).mean().item(), rel=1e-6)
+    loss.backward()
+    assert head.proj.weight.grad is not None and torch.isfinite(head.proj.weight.grad).all()
+    np.testing.assert_allclose(head.denormalize(head.normalize(target)).detach().numpy(), target.numpy(),
+                               atol=1e-5)
+
+
+class _Sampler(torch.nn.Module):
+    def __init__(self, head):
+        super().__init__()
+        self.head = head
+
+    def forward(self, *args):
+        return self.head.sample(*args)
+
+
+def test_sample_exports_as_one_graph():
+    """torch.export captures `sample` whole (no value-dependent control flow) and reproduces it."""
+    cfg = dataclasses.replace(tiny().head, ddim_eta=0.5, num_layers=2)
+    head = TrajectoryHead(tiny().backbone.dim, cfg).eval()
+    with torch.no_grad():
+        exported = torch.export.export(_Sampler(head), _inputs(b=1))
+        other = _inputs(b=1, seed=9)
+        torch.testing.assert_close(exported.module()(*other), head.sample(*other))
