@@ -139,10 +139,11 @@ def build_graphs(config: dict, seed: int = 0) -> dict[str, onnx.ModelProto]:
         helper.make_node("Reshape", ["trajectories", "flat"], ["flat_traj"]),
         helper.make_node("MatMul", ["flat_traj", "w_traj"], ["a"]),
         helper.make_node("MatMul", ["image_feature", "w_feat"], ["b"]),
-        helper.make_node("Add", ["a", "b"], ["logits"]),
+        helper.make_node("Sum", ["a", "b", "bias"], ["logits"]),
         helper.make_node("Sigmoid", ["logits"], ["components"]),
     ], [_vi("image_feature", [1, s["Fs"]]), _vi("trajectories", ["N", 8, 3])], [_vi("components", ["N", 6])],
-        [_init("flat", i64([-1, 24])), _init("w_traj", w(24, 6, scale=0.3)), _init("w_feat", w(s["Fs"], 6))])
+        [_init("flat", i64([-1, 24])), _init("w_traj", w(24, 6, scale=0.05)), _init("w_feat", w(s["Fs"], 6, scale=0.05)),
+         _init("bias", np.full(6, 2.0, dtype=np.float32))])
     return graphs
 
 
@@ -216,3 +217,52 @@ def write_fake_bundle(out_dir: str, config: dict, seed: int = 0, *, external_dat
     }
     write_manifest(out_dir, json.loads(json.dumps(manifest)))
     return out_dir
+
+
+def write_fake_fixtures(root: str, seed: int = 0) -> dict:
+    """Fixtures in the layout runtime.fixtures_check reads, recorded with onnxruntime itself (the fake
+    bundle has no PyTorch model): one .npz per graph and plan cases in every mode. Returns the index."""
+    import onnxruntime as ort
+
+    from runtime.bundle import load_bundle
+    from runtime.planner import Runtime, command_one_hot
+
+    bundle = load_bundle(root)
+    os.makedirs(os.path.join(root, "fixtures"), exist_ok=True)
+    rng = np.random.default_rng(seed)
+    index = {"format": "adaptive-wam-fixtures", "version": 1, "graphs": {}, "plans": []}
+    for name, spec in bundle.graphs.items():
+        feeds = {}
+        for t in spec.inputs:
+            shape = [d if isinstance(d, int) else 2 for d in t.shape]
+            feeds[t.name] = (rng.integers(0, 20, shape) if t.dtype == "int64" else rng.standard_normal(shape)) \
+                .astype(t.dtype)
+        session = ort.InferenceSession(spec.file.path, providers=["CPUExecutionProvider"])
+        outputs = session.run([t.name for t in spec.outputs], feeds)
+        rel = f"fixtures/graph_{name}.npz"
+        np.savez(os.path.join(root, rel), **{f"in/{k}": v for k, v in feeds.items()},
+                 **{f"out/{t.name}": v for t, v in zip(spec.outputs, outputs)})
+        index["graphs"][name] = rel
+    runtime = Runtime(bundle)
+    image = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
+    history = np.zeros((4, 7), dtype=np.float32)
+    history[:, 0], history[:, 3] = [-7.5, -5.0, -2.5, 0.0], 5.0
+    command = command_one_hot("straight")
+    cases = [("adaptive", 0.0, None), ("adaptive", bundle.eta, None), ("adaptive", 101.0, None), ("full", None, None),
+             ("trace", None, None)] + [("fixed", None, b) for b in bundle.exits]
+    for i, (mode, eta, exit_block) in enumerate(cases):
+        result = runtime.plan(image, history, command, seed=seed, mode=mode, eta=eta, exit=exit_block)
+        rel = f"fixtures/plan_{i}.npz"
+        np.savez(os.path.join(root, rel), image=image, ego_history=history, command=command,
+                 trajectory=result.trajectory, exit_block=np.int64(result.exit_block),
+                 selected_exit=np.int64(result.selected_exit),
+                 attempt_exits=np.array([a.exit for a in result.attempts], dtype=np.int64),
+                 attempt_q=np.array([a.q for a in result.attempts], dtype=np.float64),
+                 attempt_components=np.stack([a.components for a in result.attempts]),
+                 attempt_trajectories=np.stack([a.trajectory for a in result.attempts]))
+        index["plans"].append({"name": f"{mode}" + (f" eta={eta:g}" if eta is not None else "")
+                               + (f" exit={exit_block}" if exit_block else ""),
+                               "file": rel, "mode": mode, "eta": eta, "exit": exit_block, "seed": seed})
+    with open(os.path.join(root, "fixtures", "index.json"), "w", encoding="utf-8") as handle:
+        json.dump(index, handle, indent=1)
+    return index

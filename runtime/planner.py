@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
+import numpy.random  # noqa: F401 - lazily imported by numpy otherwise, on the first frame's clock
 
 from runtime.bundle import Bundle
 from runtime.gamma import Gamma
@@ -125,6 +126,16 @@ class Runtime:
         for b in bundle.exits:
             self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
             self._noise_shapes[head_noise_steps_key(b)] = store.shape(f"noise_steps@{b}")[1:]
+
+    def warm_up(self, frames: int = 1) -> None:
+        """Plan `frames` blank frames through every exit so that one-time costs (first-call allocations,
+        opencv and onnxruntime thread pools) stay out of the first real frame's timings."""
+        pre = self.preprocessing["backbone"]
+        image = np.zeros((int(pre["height"]), int(pre["width"]), 3), dtype=np.uint8)
+        history = np.zeros((4, 7), dtype=np.float32)
+        for _ in range(frames):
+            self.plan(image, history, np.array([0, 0, 0, 1], dtype=np.float32), seed=0, mode="trace")
+        self._text_cache.clear()
 
     # -- per-frame pieces ------------------------------------------------------------------------------
 
