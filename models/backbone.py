@@ -182,12 +182,16 @@ class WanBackbone(nn.Module):
         return x
 
     def video_head(self, x, e, n_first: int, grid: tuple[int, int, int]) -> torch.Tensor:
-        """Hidden state [B, L, D] -> velocity [B, out_dim, F*pt, H'*ph, W'*pw] (unpatchified)."""
+        """Hidden state [B, L, D] -> velocity [B, out_dim, F*pt, H'*ph, W'*pw]."""
+        return self.unpatchify(self.head(x, e, n_first), grid)
+
+    def unpatchify(self, tokens: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+        """[B, L, pt*ph*pw*C] with channels (pt, ph, pw, c), c fastest -> [B, C, F*pt, H'*ph, W'*pw]."""
         pt, ph, pw = self.cfg.patch_size
         frames, rows, cols = grid
-        out = self.head(x, e, n_first).reshape(x.shape[0], frames, rows, cols, pt, ph, pw, self.cfg.out_dim)
+        out = tokens.reshape(tokens.shape[0], frames, rows, cols, pt, ph, pw, self.cfg.out_dim)
         out = out.permute(0, 7, 1, 4, 2, 5, 3, 6)  # b f h w p q r c -> b c f p h q w r
-        return out.reshape(x.shape[0], self.cfg.out_dim, frames * pt, rows * ph, cols * pw)
+        return out.reshape(tokens.shape[0], self.cfg.out_dim, frames * pt, rows * ph, cols * pw)
 
     def forward(self, latent: torch.Tensor, timestep, context: torch.Tensor,
                 n_first: int | None = None) -> torch.Tensor:
