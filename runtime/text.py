@@ -13,6 +13,8 @@ Caption template: "Vehicle {motion}{turn_info} at {speed:.1f} m/s in urban envir
   the oldest row given in the current frame. If it exceeds the threshold (0.3 m) in magnitude,
   turn_info = " turning left" (positive) or " turning right" (negative); otherwise "". This reads a left
   turn and a left lane change alike as "turning left".
+The values are computed in float64 from the (float32) history; the bands and the threshold are rounded to
+float32 first, so a limit given as 0.3 compares equal to the float32 value 0.3.
 """
 from __future__ import annotations
 
@@ -70,6 +72,9 @@ def build_caption(ego_history, config: Mapping | None = None, *,
     threshold = float(turn_threshold_m if turn_threshold_m is not None else threshold)
     if len(bands) != 3 or not 0 <= bands[0] <= bands[1] <= bands[2]:
         raise ValueError(f"speed bands must be three increasing non-negative m/s values, got {bands}")
+    # Limits at the precision of the float32 history, so a displacement of exactly 0.3 m does not exceed 0.3.
+    bands = tuple(float(np.float32(b)) for b in bands)
+    threshold = float(np.float32(threshold))
 
     speed_mps = float(np.hypot(history[-1, 3], history[-1, 4]))
     motion = MOTIONS[sum(speed_mps >= b for b in bands)]
