@@ -122,7 +122,8 @@ def run(args) -> int:
         plot_frontier(Path(args.plots) / "frontier.png", table.fixed, table.adaptive, args.stat,
                       choice.policy if choice else None, args.budget_ms)
         hist = [p for p in table.adaptive if p.eta in shown] + extra
-        plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, hist or table.adaptive[-1:])
+        plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, hist or table.adaptive[-1:],
+                             chosen=choice.policy if choice else None)
         print(f"wrote {Path(args.plots) / 'frontier.png'} and {Path(args.plots) / 'exit_histogram.png'}")
     if choice is not None:
         print(choice.summary())

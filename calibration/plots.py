@@ -28,11 +28,11 @@ def plot_frontier(path, fixed: list[Policy], adaptive: list[Policy], stat: str =
                    label="full path" if p.kind == "full" else None)
         ax.annotate(p.name.replace("fixed ", ""), (x, y), textcoords="offset points", xytext=(5, -11), fontsize=8)
     ax.scatter([], [], marker="s", color="tab:orange", label="fixed exit")
-    for eta in (70.0, 80.0, 90.0, 95.0):
+    for k, eta in enumerate((70.0, 80.0, 90.0, 95.0)):
         near = [t for t in pts if t[2].eta == eta]
         if near:
-            ax.annotate(f"eta={eta:g}", (near[0][0], near[0][1]), textcoords="offset points", xytext=(4, 6),
-                        fontsize=7, color="tab:blue")
+            ax.annotate(f"eta={eta:g}", (near[0][0], near[0][1]), textcoords="offset points",
+                        xytext=(-38, 4 + 8 * (k % 2)), fontsize=7, color="tab:blue")
     if chosen is not None:
         eta = "inf" if chosen.eta is None or math.isinf(chosen.eta) else f"{chosen.eta:.4g}"
         ax.scatter([chosen.stat_ms(stat)], [100 * chosen.mean_score], s=160, facecolors="none",
@@ -49,15 +49,19 @@ def plot_frontier(path, fixed: list[Policy], adaptive: list[Policy], stat: str =
     plt.close(fig)
 
 
-def plot_exit_histograms(path, exits: list[int], policies: list[Policy], title: str = "") -> None:
-    """Grouped bars: share of scenes stopping at each exit, one group per exit and one bar per policy."""
+def plot_exit_histograms(path, exits: list[int], policies: list[Policy], title: str = "",
+                         chosen: Policy | None = None) -> None:
+    """Grouped bars: share of scenes stopping at each exit, one group per exit and one bar per policy
+    (ordered by eta; the chosen one is marked in the legend)."""
+    policies = sorted(policies, key=lambda p: math.inf if p.eta is None else p.eta)
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
     J, k = len(exits), max(len(policies), 1)
     width = 0.8 / k
     x = np.arange(J)
     for i, p in enumerate(policies):
         share = 100 * np.bincount(p.stop, minlength=J) / max(len(p.stop), 1)
-        ax.bar(x - 0.4 + width * (i + 0.5), share, width, label=p.name)
+        ax.bar(x - 0.4 + width * (i + 0.5), share, width, label=p.name + (" (chosen)" if p is chosen else ""),
+               edgecolor="tab:red" if p is chosen else None, linewidth=1.5 if p is chosen else 0)
     ax.set_xticks(x, [f"B{e}" for e in exits])
     ax.set_xlabel("exit where the planner stopped")
     ax.set_ylabel("share of scenes (%)")
