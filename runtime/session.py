@@ -116,8 +116,16 @@ class ValueStore:
 
 
 def session_options(intra_op_threads: int | None, inter_op_threads: int | None,
-                    deterministic: bool) -> ort.SessionOptions:
+                    deterministic: bool, allow_spinning: bool = False) -> ort.SessionOptions:
+    """Options shared by every session of a bundle.
+
+    Spinning is off by default: a bundle has ~20 sessions, each with its own intra-op pool, and their
+    spinning workers starved opencv and each other on a 2-core machine (measured: preprocess 166 ms
+    -> 21 ms median per frame with spinning off).
+    """
     so = ort.SessionOptions()
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "1" if allow_spinning else "0")
     if intra_op_threads is not None:
         so.intra_op_num_threads = int(intra_op_threads)
     if inter_op_threads is not None:
@@ -132,7 +140,8 @@ class StageRunner:
     """Sessions for every graph of a bundle, the store, and one IOBinding per stage bound once."""
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
-                 inter_op_threads: int | None = None, deterministic: bool = True) -> None:
+                 inter_op_threads: int | None = None, deterministic: bool = True,
+                 allow_spinning: bool = False) -> None:
         self.providers = tuple(providers)
         if not self.providers:
             raise ValueError("providers must name at least one execution provider")
@@ -144,7 +153,7 @@ class StageRunner:
                                  f"(this onnxruntime has: {', '.join(sorted(available))})")
         self.device = device_for(self.providers)
         self.stages = stage_table(bundle)
-        options = session_options(intra_op_threads, inter_op_threads, deterministic)
+        options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
         self.sessions = {name: ort.InferenceSession(spec.file.path, options, providers=list(self.providers))
                          for name, spec in bundle.graphs.items()}
         self.store = ValueStore(self.device)
