@@ -54,15 +54,30 @@ def _build_text_encoder(cfg: AWAMConfig) -> nn.Module | None:
     return TinyTextEncoder(cfg.text, cfg.backbone.text_dim)
 
 
+def build_component(cfg: AWAMConfig, name: str) -> nn.Module | None:
+    """One submodule of AdaptiveWAM by its attribute name (None where the preset has none built)."""
+    if name == "backbone":
+        return WanBackbone(cfg.backbone)
+    if name == "image_encoder":
+        return _build_image_encoder(cfg)[0]
+    if name == "text_encoder":
+        return _build_text_encoder(cfg)
+    if name == "heads":
+        return nn.ModuleList(TrajectoryHead(cfg.backbone.dim, cfg.head) for _ in cfg.exits)
+    if name == "scorer":
+        return TrajectoryScorer(cfg)
+    raise ValueError(f"unknown component '{name}'")
+
+
 class AdaptiveWAM(nn.Module):
     def __init__(self, cfg: AWAMConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = WanBackbone(cfg.backbone)
+        self.backbone = build_component(cfg, "backbone")
         self.image_encoder, self.image_encoder_missing = _build_image_encoder(cfg)
         self.text_encoder = _build_text_encoder(cfg)
-        self.heads = nn.ModuleList(TrajectoryHead(cfg.backbone.dim, cfg.head) for _ in cfg.exits)
-        self.scorer = TrajectoryScorer(cfg)
+        self.heads = build_component(cfg, "heads")
+        self.scorer = build_component(cfg, "scorer")
 
     def head_for(self, exit_block: int) -> TrajectoryHead:
         return self.heads[self.cfg.exits.index(exit_block)]

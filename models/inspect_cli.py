@@ -24,47 +24,61 @@ def _shape(shape) -> str:
     return "x".join(str(int(n)) for n in shape)
 
 
-def _build(target: str):
-    """-> (config, meta-device model, source description)."""
-    import torch
-
-    from models.awam import AdaptiveWAM
-    from models.checkpoint import check_table, read_header
-    from models.config import PRESETS, preset
-
-    if target in PRESETS:
-        cfg, source = preset(target), f"preset {target}"
+def _missing_reason(cfg, name: str) -> str:
+    if name == "image_encoder":
+        from models.awam import _build_image_encoder
+        import torch
         with torch.device("meta"):
-            model = AdaptiveWAM(cfg)
-        return cfg, model, source
-    if target.endswith(".safetensors") or "/" in target or "\\" in target:
-        cfg, table = read_header(target)
-        with torch.device("meta"):
-            model = AdaptiveWAM(cfg)
-        check_table(target, model.state_dict(), table)
-        return cfg, model, f"checkpoint {target} (preset {cfg.name})"
-    raise ValueError(f"'{target}' is neither a preset ({', '.join(PRESETS)}) nor a .safetensors checkpoint path")
+            return _build_image_encoder(cfg)[1] or ""
+    return f"the text encoder '{cfg.text.kind}' is external to the model"
 
 
 def run(args: argparse.Namespace) -> int:
-    from models.checkpoint import CheckpointError
+    from models.config import PRESETS, preset
+
+    target = args.target
+    is_preset = target in PRESETS
+    if not is_preset and not (target.endswith(".safetensors") or "/" in target or "\\" in target):
+        print(f"awam inspect: '{target}' is neither a preset ({', '.join(PRESETS)}) nor a .safetensors "
+              "checkpoint path", file=sys.stderr)
+        return 2
+    import torch
+
+    from models.awam import AdaptiveWAM, build_component
+    from models.checkpoint import CheckpointError, check_table, read_header
+
     try:
-        cfg, model, source = _build(args.target)
+        if is_preset:
+            cfg, source = preset(target), f"preset {target}"
+            model = None
+        else:
+            cfg, table = read_header(target)
+            with torch.device("meta"):
+                model = AdaptiveWAM(cfg)
+            check_table(target, model.state_dict(), table)
+            source = f"checkpoint {target} (preset {cfg.name})"
     except (ValueError, CheckpointError) as exc:
         print(f"awam inspect: {exc}", file=sys.stderr)
         return 2
 
     if args.state_dict:
-        module = getattr(model, args.state_dict)
+        if model is None:
+            with torch.device("meta"):
+                module = build_component(cfg, args.state_dict)
+        else:
+            module = getattr(model, args.state_dict)
         if module is None:
-            why = model.image_encoder_missing if args.state_dict == "image_encoder" else \
-                f"the text encoder '{cfg.text.kind}' is external to the model"
-            print(f"awam inspect: {cfg.name} has no {args.state_dict}: {why}", file=sys.stderr)
+            print(f"awam inspect: {cfg.name} has no {args.state_dict}: {_missing_reason(cfg, args.state_dict)}",
+                  file=sys.stderr)
             return 1
         out = sys.stdout
         for key, tensor in module.state_dict().items():
             out.write(f"{key}\t{_shape(tensor.shape)}\n")
         return 0
+
+    if model is None:
+        with torch.device("meta"):
+            model = AdaptiveWAM(cfg)
 
     def count(module) -> int:
         return sum(p.numel() for p in module.parameters())
@@ -74,8 +88,7 @@ def run(args: argparse.Namespace) -> int:
     for name in COMPONENTS:
         module = getattr(model, name)
         if module is None:
-            why = model.image_encoder_missing if name == "image_encoder" else f"external ({cfg.text.kind})"
-            print(f"  {name:<14} not built: {why}")
+            print(f"  {name:<14} not built: {_missing_reason(cfg, name)}")
             continue
         n = count(module)
         total += n

@@ -148,16 +148,17 @@ def test_deterministic_with_fixed_noise_and_sensitive_to_it(model, inputs, noise
     for a, b in zip(traced.attempts, again.attempts):
         np.testing.assert_array_equal(a.trajectory, b.trajectory)
         assert a.q == b.q
-    other = plan(model, inputs, draw_plan_noise(tiny().to_dict(), seed=12), mode="trace")
-    assert not np.allclose(other.attempts[0].trajectory, traced.attempts[0].trajectory)
+    other = plan(model, inputs, draw_plan_noise(tiny().to_dict(), seed=12), mode="fixed", exit=5)
+    assert not np.allclose(other.trajectory, traced.attempts[0].trajectory)
 
 
 def test_timings_name_every_stage(model, inputs, noise, traced):
-    result = plan(model, inputs, noise, mode="adaptive", eta=101.0)
     expected = {"text", "image_encoder", "prologue", "scorer_image", "total"}
     expected |= {f"{stage}@{l}" for l in EXITS for stage in ("segment", "head", "scorer_traj")}
-    assert set(result.timings_ms) == expected
-    assert all(v >= 0 for v in result.timings_ms.values())
+    assert set(traced.timings_ms) == expected
+    assert all(v >= 0 for v in traced.timings_ms.values())
+    assert set(plan(model, inputs, noise, mode="fixed", exit=9).timings_ms) == {
+        "text", "image_encoder", "prologue", "scorer_image", "total", "segment@9", "head@9", "scorer_traj@9"}
 
 
 def test_each_block_runs_once_per_plan_and_resuming_equals_uninterrupted(model, inputs, noise):
