@@ -146,8 +146,11 @@ class WanBackbone(nn.Module):
     def time_rows(self, timestep) -> tuple[torch.Tensor, torch.Tensor]:
         """Embeddings for t = 0 (row 0) and t = timestep (row 1): e [2, D], e0 [2, 6, D], fp32."""
         device = self.patch_embedding.weight.device
-        t = torch.stack([torch.zeros((), device=device),
-                         torch.as_tensor(timestep, dtype=torch.float32, device=device).reshape(())])
+        if isinstance(timestep, torch.Tensor):
+            timestep = timestep.to(device=device, dtype=torch.float32).reshape(())
+        else:
+            timestep = torch.tensor(float(timestep), device=device)
+        t = torch.stack([torch.zeros_like(timestep), timestep])
         e = self.time_embedding(sinusoidal_embedding(t, self.cfg.freq_dim))
         return e, self.time_projection(e).unflatten(1, (6, self.cfg.dim))
 

@@ -1,0 +1,73 @@
+"""The backbone pieces export to ONNX and run in onnxruntime with the PyTorch numbers: a block segment
+(compact modulation, real RoPE tables as inputs) and the time rows (the fp32 exact-reduction sinusoid)."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from models.backbone import WanBackbone
+from models.config import tiny
+from models.timestep import sinusoidal_embedding, sinusoidal_embedding_float64
+
+
+class Segment(torch.nn.Module):
+    def __init__(self, backbone, first, last, n_first):
+        super().__init__()
+        self.backbone, self.first, self.last, self.n_first = backbone, first, last, n_first
+
+    def forward(self, x, e0, context, cos, sin):
+        return self.backbone.run_blocks(x, self.first, self.last, e0, self.n_first, context, cos, sin)
+
+
+class Sinusoid(torch.nn.Module):
+    def forward(self, t):
+        return sinusoidal_embedding(t, 256)
+
+
+def export(module, args, path, names):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, str(path), input_names=names, opset_version=18, dynamo=False)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def test_segment_exports_and_matches_pytorch(tmp_path):
+    cfg = tiny()
+    torch.manual_seed(0)
+    model = WanBackbone(cfg.backbone).eval()
+    gen = torch.Generator().manual_seed(2)
+    h, w = cfg.camera.latent_hw
+    latent = torch.randn(1, cfg.backbone.in_dim, cfg.camera.latent_frames, h, w, generator=gen)
+    with torch.no_grad():
+        x, grid = model.patchify(latent)
+        _, e0 = model.time_rows(cfg.noise.timestep)
+        context = model.embed_text(torch.randn(1, cfg.text.n_tokens, cfg.backbone.text_dim, generator=gen))
+        cos, sin = model.rope(grid)
+        segment = Segment(model, 5, 9, grid[1] * grid[2])
+        expected = segment(x, e0, context, cos, sin).numpy()
+    inputs = dict(x=x, e0=e0, context=context, cos=cos, sin=sin)
+    session = export(segment, tuple(inputs.values()), tmp_path / "segment.onnx", list(inputs))
+    got = session.run(None, {k: v.numpy() for k, v in inputs.items()})[0]
+    assert np.abs(got - expected).max() < 1e-4
+    assert np.abs(got - x.numpy()).max() > 1e-2
+
+
+def test_exported_sinusoid_keeps_fp32_exactness(tmp_path):
+    t = np.concatenate([np.arange(0, 1000), [0.5, 123.25]]).astype(np.float32)
+    session = export(Sinusoid(), (torch.zeros(len(t)),), tmp_path / "sinusoid.onnx", ["t"])
+    got = session.run(None, {"t": t})[0]
+    assert np.abs(got - sinusoidal_embedding_float64(t.astype(np.float64), 256)).max() < 1e-6
