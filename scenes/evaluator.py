@@ -6,7 +6,8 @@
 Rules as implemented (the approximations are listed in scenes/README.md):
 - rollout: scenes.rollout (exact tracking of a C1 interpolation at 10 Hz, 41 states t = 0 ... 4 s);
 - NC: oriented-box overlap (SAT) of the ego box with every logged agent at every state. Agents already
-  overlapping the ego at t = 0 are ignored. A collision counts (NC = 0) unless the ego is stopped
+  overlapping the ego at t = 0 are ignored; only the first contact with an agent is classified. A collision
+  counts (NC = 0) unless the ego is stopped
   (< 0.05 m/s) or the agent hits the ego from behind; a lateral hit counts only while the ego straddles
   lanes or leaves the drivable area; a hit on a stopped agent always counts;
 - DAC: every ego corner at every state inside the drivable raster (lanes widened by 1 m);
@@ -139,6 +140,12 @@ def _no_at_fault_collisions(scene, centres, corners, speed, corners_drivable) ->
     p, t, a = _pairwise_overlaps(centres, corners, poses, agent_corners, valid, reach)
     if p.size == 0:
         return nc
+    # Only the first contact with each agent is classified, as NAVSIM skips tracks already collided with
+    # (a logged agent that rear-ends the ego drives on through it, which must not turn into a front hit).
+    order = np.lexsort((t, a, p))
+    p, t, a = p[order], t[order], a[order]
+    first = np.concatenate([[True], (p[1:] != p[:-1]) | (a[1:] != a[:-1])])
+    p, t, a = p[first], t[first], a[first]
     ego = centres[p, t]
     rel = poses[a, t, :2] - ego[:, :2]
     c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])

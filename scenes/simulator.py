@@ -37,11 +37,11 @@ HISTORY_LOG_FRAMES = HISTORY_FRAMES * FRAMES_PER_STEP  # 20 frames logged before
 FUTURE_FRAMES = FUTURE_POSES * FRAMES_PER_STEP  # 40 frames after t0
 AGENT_KEEP_RADIUS_M = 150.0
 LANE_CROP_MARGIN_M = 20.0
-SCENARIO_WEIGHTS = {"highway": 0.2, "merge": 0.1, "exit": 0.1, "intersection": 0.25, "roundabout": 0.15,
+SCENARIO_WEIGHTS = {"highway": 0.2, "merge": 0.1, "exit": 0.1, "intersection": 0.2, "roundabout": 0.2,
                     "two-way": 0.1, "u-turn": 0.1}
 ENV_IDS = {"highway": "highway-fast-v0", "merge": "merge-v1", "exit": "exit-v0", "intersection": "intersection-v2",
            "roundabout": "roundabout-v1", "two-way": "two-way-v0", "u-turn": "u-turn-v1"}
-WARMUP_MAX_S = {"highway": 4.0, "merge": 5.0, "exit": 5.0, "intersection": 8.0, "roundabout": 8.0,
+WARMUP_MAX_S = {"highway": 4.0, "merge": 5.0, "exit": 5.0, "intersection": 6.0, "roundabout": 8.0,
                 "two-way": 4.0, "u-turn": 5.0}
 """Random extra warm-up: long where it matters (turns happen late at junctions), short on open roads."""
 _IDM_CONSTANTS = ("ACC_MAX", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED", "DELTA",
@@ -141,7 +141,8 @@ def _configure_variety(env, scenario: str, rng: np.random.Generator) -> dict:
         variety["vehicles_density"] = float(rng.uniform(0.7, 1.6))
         variety["lanes_count"] = int(rng.integers(2, 5))
     if scenario == "intersection":
-        variety["spawn_probability"] = float(rng.uniform(0.3, 0.8))
+        variety["spawn_probability"] = float(rng.uniform(0.2, 0.6))
+        variety["initial_vehicle_count"] = int(rng.integers(5, 11))
     env.config.update(variety)
     return variety
 
