@@ -130,13 +130,13 @@ class WanBackbone(nn.Module):
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
-        """The official init: Xavier-uniform Linears with zero bias, N(0, 0.02) embeddings, zero output head."""
+        """WanModel.init_weights: Xavier-uniform Linears with zero bias and patch conv, N(0, 0.02) text and time
+        MLPs, zero output head (so a fresh model predicts zero velocity)."""
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 nn.init.xavier_uniform_(module.weight)
                 nn.init.zeros_(module.bias)
-        nn.init.xavier_uniform_(self.patch_embedding.weight.flatten(1))
-        nn.init.zeros_(self.patch_embedding.bias)
+        nn.init.xavier_uniform_(self.patch_embedding.weight.flatten(1))  # in place through the view
         for seq in (self.text_embedding, self.time_embedding):
             for module in seq:
                 if isinstance(module, nn.Linear):
