@@ -32,7 +32,7 @@ def draw_scene(scene: Scene, path: str, trajectories: np.ndarray | None = None,
     strip_ax.set_title("future camera at t = 1, 2, 3, 4 s (along the expert)", fontsize=9)
     strip_ax.axis("off")
 
-    ax = fig.add_axes([0.56, 0.06, 0.34, 0.88])
+    ax = fig.add_axes([0.57, 0.10, 0.33, 0.84])
     # Plot axes: horizontal = -y (left of the ego is left), vertical = x (forward is up).
     road = np.where(rasters.road > 0, 0.55, 0.95)
     road = np.where(rasters.markings > 0, 1.0, road)
