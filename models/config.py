@@ -31,6 +31,14 @@ class BackboneConfig:
     eps: float = 1e-6
     rope_max_positions: int = 1024
 
+    def __post_init__(self) -> None:
+        if self.num_heads < 1 or self.dim % self.num_heads or (self.dim // self.num_heads) % 2:
+            raise ValueError(f"backbone dim {self.dim} must split into {self.num_heads} heads of even width")
+        if self.dim // self.num_heads < 6:
+            raise ValueError("backbone head width must be >= 6 (RoPE needs frame, row and column pairs)")
+        if self.freq_dim < 2 or self.freq_dim % 2:
+            raise ValueError(f"backbone freq_dim must be a positive even number, got {self.freq_dim}")
+
     @property
     def head_dim(self) -> int:
         return self.dim // self.num_heads

@@ -270,3 +270,11 @@ def test_first_frame_tokens_see_timestep_zero(tiny_model):
         length = x.shape[1]
         outs = [tiny_model.run_blocks(x, 0, 2, tiny_model.time_rows(t)[1], length, ctx, cos, sin) for t in (870.0, 500.0)]
     assert torch.equal(outs[0], outs[1])
+
+
+def test_backbone_config_refuses_unsplittable_heads():
+    import dataclasses
+    with pytest.raises(ValueError, match="heads of even width"):
+        dataclasses.replace(tiny().backbone, num_heads=3)
+    with pytest.raises(ValueError, match="freq_dim"):
+        dataclasses.replace(tiny().backbone, freq_dim=63)
