@@ -2,6 +2,7 @@
 compact modulation against the per-token official form, resume equality, shapes, determinism."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -273,7 +274,6 @@ def test_first_frame_tokens_see_timestep_zero(tiny_model):
 
 
 def test_backbone_config_refuses_unsplittable_heads():
-    import dataclasses
     with pytest.raises(ValueError, match="heads of even width"):
         dataclasses.replace(tiny().backbone, num_heads=3)
     with pytest.raises(ValueError, match="freq_dim"):
