@@ -10,13 +10,12 @@ import pytest
 import torch
 
 from models.backbone import WanBackbone
+from tests.reference import reference_table
 from models.config import tiny, wan22_ti2v_5b
 from models.rope import apply_rope, axis_widths, rope_tables
 from models.timestep import flow_unipc_timesteps, sinusoidal_embedding, sinusoidal_embedding_float64
 
-REFERENCE = Path("/work/shared/reference/wan22_ti2v5b_dit_state_dict.tsv")
-if not REFERENCE.is_file():  # a clean clone keeps a copy beside the tests, if the lead adds one
-    REFERENCE = Path(__file__).parent / "data" / REFERENCE.name
+REFERENCE = reference_table("wan22_ti2v5b_dit_state_dict.tsv")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -50,7 +49,6 @@ def tiny_inputs(cfg, batch=1, seed=1):
 
 # ---------------------------------------------------------------- state dict of the real preset
 
-@pytest.mark.skipif(not REFERENCE.is_file(), reason="reference table not available")
 def test_real_preset_state_dict_equals_reference_table():
     with torch.device("meta"):
         model = WanBackbone(wan22_ti2v_5b().backbone)

@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-REFERENCE = Path("/work/shared/reference")
+from tests.reference import DATA
+
+REFERENCE = DATA
 AWAM = [sys.executable, "-m", "awam"]
 
 
@@ -21,7 +23,6 @@ def _table(name: str) -> str:
     return "".join("\t".join(row.split("\t")[:2]) + "\n" for row in rows if not row.startswith("#"))
 
 
-@pytest.mark.skipif(not (REFERENCE / "wan22_ti2v5b_dit_state_dict.tsv").is_file(), reason="no reference tables")
 def test_real_preset_backbone_table_equals_reference():
     result = _inspect("wan2.2-ti2v-5b", "--state-dict", "backbone")
     assert result.returncode == 0, result.stderr

@@ -12,11 +12,11 @@ import torch.nn.functional as F
 from models.config import COMPONENTS, GammaConfig, tiny, wan22_ti2v_5b
 from models.gamma import q_value
 from models.scorer import DinoV2Encoder, TrajectoryScorer
+from tests.reference import reference_table
 
-TSV = Path("/work/shared/reference/dinov2_vits14_state_dict.tsv")
+TSV = reference_table("dinov2_vits14_state_dict.tsv")
 
 
-@pytest.mark.skipif(not TSV.is_file(), reason="reference table not available")
 def test_real_scorer_encoder_matches_dinov2_vits14_table():
     rows = [line.split("\t") for line in TSV.read_text().splitlines()[1:]]
     with torch.device("meta"):
