@@ -1,0 +1,273 @@
+"""Write a bundle directory (docs/bundle.md): graphs, manifest.json, fixtures.
+
+`write_bundle(model, out_dir, source=...)` exports every graph of `export.graphs.build_graphs(model)`,
+reads each file's IO signature, sha256 and size back from disk, records fixtures (per-graph PyTorch
+inputs/outputs on fixture frame 0; end-to-end reference plans in every mode on each fixture frame),
+signs the manifest, and finally loads the result with `runtime.bundle.load_bundle`, so a bundle that the
+runtime would refuse is never reported as written.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from export.graphs import build_graphs
+from export.onnx_export import (DEFAULT_EXTERNAL_THRESHOLD_BYTES, DEFAULT_OPSET, export_graph, file_sha256,
+                                file_size)
+from export.reference import Frame, graph_cases, plan_cases, preprocessing_spec, random_frame, reference_plan
+from runtime.manifest import FORMAT, SCHEMA_VERSION, sign
+
+FIXTURES_FORMAT = "adaptive-wam-fixtures"
+FIXTURE_SEED_BASE = 0
+"""Fixture frame k uses noise/frame seed FIXTURE_SEED_BASE + k (verify's fresh seeds start at 1000)."""
+
+TOLERANCES = {
+    "text_encoder": {"atol": 1e-4, "rtol": 1e-4},
+    "image_encoder": {"atol": 1e-4, "rtol": 1e-4},
+    "prologue": {"atol": 1e-4, "rtol": 1e-4},
+    "segment": {"atol": 1e-4, "rtol": 1e-4},
+    "head": {"atol": 2e-3, "rtol": 1e-4},
+    "scorer_image": {"atol": 1e-4, "rtol": 1e-4},
+    "scorer_traj": {"atol": 1e-5, "rtol": 1e-4},
+}
+"""Per-graph-kind parity tolerances written to the manifest (|ort - torch| <= atol + rtol * |torch|).
+
+fp32 CPU parity of tiny measured 1e-8..2e-6 on every graph except the heads (five unrolled DDIM steps,
+outputs up to ~65 m): up to 1.6e-4 m. The heads' atol (metres) stays 5x below the end-to-end trajectory
+tolerance of 0.01 m; scorer_traj's (components in [0, 1]) keeps a Q error far below 0.05 points."""
+
+END_TO_END_TOLERANCES = {"trajectory_m": 0.01, "q_points": 0.05}
+
+
+class BundleWriteError(RuntimeError):
+    """The output directory cannot take a bundle (message names it and says why)."""
+
+
+@dataclass
+class GraphRow:
+    name: str
+    kind: str
+    parameters: int
+    """Weight values stored in the graph file (initializer elements, constant tables included)."""
+    size: int
+    """Bytes on disk, .onnx plus external data."""
+    seconds: float
+
+
+@dataclass
+class BundleSummary:
+    out_dir: Path
+    graphs: list[GraphRow] = field(default_factory=list)
+    fixture_plans: int = 0
+    seconds: float = 0.0
+    manifest_sha256: str = ""
+
+    @property
+    def total_size(self) -> int:
+        return sum(r.size for r in self.graphs)
+
+    def table(self) -> str:
+        lines = [f"{'graph':<16} {'kind':<13} {'parameters':>11} {'file size':>12} {'export s':>9}"]
+        for r in self.graphs:
+            lines.append(f"{r.name:<16} {r.kind:<13} {r.parameters:>11,} {_mib(r.size):>12} {r.seconds:>9.1f}")
+        lines.append(f"{'total':<16} {'':<13} {sum(r.parameters for r in self.graphs):>11,} "
+                     f"{_mib(self.total_size):>12} {self.seconds:>9.1f}")
+        return "\n".join(lines)
+
+
+def _mib(size: int) -> str:
+    return f"{size / 2**20:.2f} MiB"
+
+
+def prepare_out_dir(out_dir: Path) -> None:
+    """Create `out_dir`, or empty an existing bundle's own entries; refuse a non-empty non-bundle dir."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise BundleWriteError(f"{out_dir}: exists and is not a directory")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        manifest = out_dir / "manifest.json"
+        try:
+            is_bundle = json.loads(manifest.read_text(encoding="utf-8")).get("format") == FORMAT
+        except (OSError, ValueError, AttributeError):
+            is_bundle = False
+        if not is_bundle:
+            raise BundleWriteError(f"{out_dir}: not empty and not a bundle (no manifest.json of format "
+                                   f"{FORMAT!r}); refusing to write into it")
+        for entry in ("graphs", "fixtures"):
+            if (out_dir / entry).is_symlink():
+                raise BundleWriteError(f"{out_dir / entry}: is a symbolic link; refusing to clear it")
+            shutil.rmtree(out_dir / entry, ignore_errors=True)
+        manifest.unlink()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _file_entry(root: Path, path: Path) -> dict:
+    return {"file": path.relative_to(root).as_posix(), "sha256": file_sha256(path), "size": file_size(path)}
+
+
+def _stored_parameters(path: Path) -> int:
+    model = onnx.load(str(path), load_external_data=False)
+    count = 0
+    for tensor in model.graph.initializer:
+        n = 1
+        for d in tensor.dims:
+            n *= d
+        count += n
+    return count
+
+
+def _producer() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    import onnxruntime
+    import torch
+
+    try:
+        awam_version = version("adaptive-wam")
+    except PackageNotFoundError:
+        awam_version = "unknown"
+    return {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+            "adaptive_wam": awam_version}
+
+
+def _progress(stream, done: int, total: int, label: str, start: float) -> None:
+    if stream is None:
+        return
+    width = 30
+    filled = int(width * done / total) if total else width
+    stream.write(f"\rexport [{'#' * filled}{'-' * (width - filled)}] {done}/{total} "
+                 f"{time.monotonic() - start:5.0f}s  {label:<28}")
+    if done == total:
+        stream.write("\n")
+    stream.flush()
+
+
+def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
+                 external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
+                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
+    """Export `model` (an AdaptiveWAM) to a bundle at `out_dir` and return what was written.
+
+    source: the manifest's model.source ('checkpoint <sha256>' or 'random-init:PRESET:SEED').
+    eta: the default threshold (provenance 'default'). fixture_frames: K seeded frames for the end-to-end
+    fixtures (0 records per-graph fixtures only). external: 'auto' (external data above the threshold),
+    'always' or 'never'.
+    """
+    start = time.monotonic()
+    out_dir = Path(out_dir)
+    if not np.isfinite(eta):
+        raise ValueError(f"eta must be a finite number, got {eta}")
+    if fixture_frames < 0:
+        raise ValueError(f"fixture_frames must be >= 0, got {fixture_frames}")
+    prepare_out_dir(out_dir)
+    root = out_dir.resolve()
+    cfg = model.cfg
+    graphs = build_graphs(model)
+    frames = [random_frame(cfg, FIXTURE_SEED_BASE + k) for k in range(max(fixture_frames, 1))]
+    cases = graph_cases(graphs, cfg, frames[0])
+    e2e = plan_cases(cfg.exits, eta) if fixture_frames else []
+    total = len(graphs) + len(frames[:fixture_frames]) * len(e2e) + 1
+    done = 0
+    summary = BundleSummary(out_dir=root)
+
+    entries = {}
+    for spec in graphs:
+        _progress(progress_stream, done, total, f"graph {spec.name}", start)
+        t0 = time.monotonic()
+        inputs, _ = cases[spec.name]
+        import torch
+
+        exported = export_graph(spec.module, {k: torch.from_numpy(v) for k, v in inputs.items()},
+                                list(spec.output_names), root / "graphs" / f"{spec.name}.onnx",
+                                dynamic_dims=spec.dynamic_dims, opset=opset, external=external,
+                                external_threshold_bytes=external_threshold_bytes)
+        entry = _file_entry(root, exported.path)
+        entry["external_data"] = [_file_entry(root, p) for p in exported.external_data]
+        entry["inputs"] = [t.to_dict() for t in exported.inputs]
+        entry["outputs"] = [t.to_dict() for t in exported.outputs]
+        entry["tolerance"] = dict(TOLERANCES[spec.kind])
+        entries[spec.name] = entry
+        summary.graphs.append(GraphRow(spec.name, spec.kind, _stored_parameters(exported.path),
+                                       entry["size"] + sum(e["size"] for e in entry["external_data"]),
+                                       time.monotonic() - t0))
+        done += 1
+
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "format": FORMAT,
+        "model": {"config": cfg.to_dict(), "source": source},
+        "exits": list(cfg.exits),
+        "video_noise": {"s_star": cfg.noise.s_star, "index_base": cfg.noise.index_base,
+                        "sampling_steps": cfg.noise.sampling_steps, "timestep": float(cfg.noise.timestep),
+                        "sigma": float(cfg.noise.sigma)},
+        "eta": {"value": float(eta), "provenance": {"source": "default"}},
+        "gamma": {"multiplicative": list(cfg.gamma.multiplicative),
+                  "weighted": [[name, float(w)] for name, w in cfg.gamma.weighted]},
+        "preprocessing": preprocessing_spec(cfg),
+        "text": {"graph": "text_encoder", "n_tokens": cfg.text.n_tokens, "tokenizer": "awam-words-v1",
+                 "caption": {"speed_bands_mps": [float(b) for b in cfg.caption_speed_bands_mps],
+                             "turn_threshold_m": float(cfg.caption_turn_threshold_m)}},
+        "graphs": entries,
+        "opset": opset,
+        "producer": _producer(),
+        "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
+        "latency_profile": None,
+    }
+    manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    summary.manifest_sha256 = manifest["manifest_sha256"]
+
+    fixtures = root / "fixtures"
+    fixtures.mkdir(exist_ok=True)
+    index = {"format": FIXTURES_FORMAT, "version": 1, "graphs": {}, "plans": [],
+             "tolerances": dict(END_TO_END_TOLERANCES)}
+    for name, (inputs, outputs) in cases.items():
+        rel = f"fixtures/graph_{name}.npz"
+        np.savez(root / rel, **{f"in/{k}": v for k, v in inputs.items()},
+                 **{f"out/{k}": v for k, v in outputs.items()})
+        index["graphs"][name] = rel
+    for k, frame in enumerate(frames[:fixture_frames]):
+        for case in e2e:
+            _progress(progress_stream, done, total, f"plan frame {k} {case.name}", start)
+            rel = f"fixtures/plan_{len(index['plans']):03d}.npz"
+            write_plan_fixture(root / rel, frame, reference_plan(model, frame, case))
+            index["plans"].append({"name": f"frame{k} {case.name}", "file": rel, "mode": case.mode,
+                                   "eta": case.eta, "exit": case.exit, "seed": frame.seed})
+            done += 1
+    (fixtures / "index.json").write_text(json.dumps(index, indent=1) + "\n", encoding="utf-8")
+    summary.fixture_plans = len(index["plans"])
+
+    _progress(progress_stream, done, total, "validating with runtime.bundle", start)
+    from runtime.bundle import load_bundle
+
+    load_bundle(root)
+    _progress(progress_stream, total, total, "done", start)
+    summary.seconds = time.monotonic() - start
+    return summary
+
+
+def write_plan_fixture(path: Path, frame: Frame, result) -> None:
+    """One end-to-end case: the raw frame and the reference planner's result (runtime.fixtures_check keys)."""
+    np.savez(path, image=frame.image, ego_history=frame.ego_history, command=frame.command,
+             trajectory=np.asarray(result.trajectory, dtype=np.float32),
+             exit_block=np.int64(result.exit_block), selected_exit=np.int64(result.selected_exit),
+             attempt_exits=np.array([a.exit for a in result.attempts], dtype=np.int64),
+             attempt_q=np.array([a.q for a in result.attempts], dtype=np.float64),
+             attempt_components=np.stack([np.asarray(a.components, dtype=np.float32) for a in result.attempts]),
+             attempt_trajectories=np.stack([np.asarray(a.trajectory, dtype=np.float32) for a in result.attempts]))
+
+
+def bundle_size(out_dir) -> int:
+    """Bytes of every regular file under the bundle directory."""
+    total = 0
+    for dirpath, _, files in os.walk(out_dir):
+        for name in files:
+            total += os.path.getsize(os.path.join(dirpath, name))
+    return total

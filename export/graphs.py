@@ -1,0 +1,217 @@
+"""One PyTorch wrapper per bundle graph (docs/bundle.md, "Graphs and their IO").
+
+Each wrapper's forward takes exactly the graph's inputs, positionally in the documented order, and returns
+exactly its outputs, so the same module is exported and is the PyTorch side of `awam verify` (parity per
+graph on identical inputs). Everything that depends only on the config and the weights is computed here,
+once, and held as a constant buffer:
+- the compact time modulation rows e0 [2, 6, D] for t = 0 and t = cfg.noise.timestep (the backbone's own
+  `time_rows`, whose fp32 sinusoid matches the float64 reference to a few ulps);
+- the RoPE cos/sin tables [L, head_dim/2] (float64 angles cast to fp32, models/rope.py);
+- the scorer's positional embedding interpolated once to the fixed input grid (no Resize in the graph).
+Shapes are for batch 1 (symbols as in docs/bundle.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from models.awam import AdaptiveWAM
+from models.config import AWAMConfig
+
+GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "text_encoder": (("token_ids",), ("text_context",)),
+    "image_encoder": (("image",), ("latent",)),
+    "prologue": (("latent", "video_noise", "text_context"), ("hidden", "e0", "context")),
+    "segment": (("hidden", "e0", "context"), ("hidden_out",)),
+    "head": (("hidden", "ego_status", "history", "noise_init", "noise_steps"), ("trajectory",)),
+    "scorer_image": (("image",), ("image_feature",)),
+    "scorer_traj": (("image_feature", "trajectories"), ("components",)),
+}
+"""Graph kind -> (input names, output names), in forward order."""
+
+DYNAMIC_DIMS: dict[str, dict[str, dict[int, str]]] = {
+    "scorer_traj": {"trajectories": {0: "N"}, "components": {0: "N"}}}
+"""Graph kind -> {input or output name: {axis: symbol}} for the dims that stay symbolic."""
+
+
+def segment_name(previous_exit: int, exit_block: int) -> str:
+    return f"segment_{previous_exit}_{exit_block}"
+
+
+def head_name(exit_block: int) -> str:
+    return f"head_{exit_block}"
+
+
+def token_grid(cfg: AWAMConfig) -> tuple[int, int, int]:
+    """(F_lat, h / pt, w / pw) token grid of the backbone for the camera size."""
+    pt, ph, pw = cfg.backbone.patch_size
+    h, w = cfg.camera.latent_hw
+    return cfg.camera.latent_frames // pt, h // ph, w // pw
+
+
+class TextEncoderGraph(nn.Module):
+    """token_ids int64 [1, n] -> text_context f32 [1, n, text_dim] (zero rows at pads)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        if model.text_encoder is None:
+            raise ValueError(f"preset '{model.cfg.name}' has an external text encoder; no text_encoder graph")
+        self.text_encoder = model.text_encoder
+
+    def forward(self, token_ids):
+        return self.text_encoder(token_ids)
+
+
+class ImageEncoderGraph(nn.Module):
+    """image f32 [1, 3, Hc, Wc] in [-1, 1] -> latent f32 [1, z, 1, h, w] (normalised)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        if model.image_encoder is None:
+            raise ValueError(f"preset '{model.cfg.name}': {model.image_encoder_missing}")
+        self.image_encoder = model.image_encoder
+
+    def forward(self, image):
+        return self.image_encoder(image)
+
+
+class PrologueGraph(nn.Module):
+    """latent [1, z, 1, h, w], video_noise [z, F-1, h, w], text_context [1, n, text_dim]
+    -> hidden [1, L, D] (patch tokens of [latent; video_noise], frame-major), e0 [2, 6, D] (constant rows for
+    t = 0 and t = t*), context [1, text_len, D] (text MLP of the zero-padded text context)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        backbone = model.backbone
+        self.patch_embedding = backbone.patch_embedding
+        self.text_embedding = backbone.text_embedding
+        self.text_len = backbone.cfg.text_len
+        with torch.no_grad():
+            _, e0 = backbone.time_rows(model.cfg.noise.timestep)
+        self.register_buffer("e0_rows", e0.detach().clone())
+
+    def forward(self, latent, video_noise, text_context):
+        x = self.patch_embedding(torch.cat([latent, video_noise[None]], dim=2))
+        hidden = x.flatten(2).transpose(1, 2)
+        n = text_context.shape[1]
+        context = self.text_embedding(nn.functional.pad(text_context, (0, 0, 0, self.text_len - n)))
+        # "+ 0" gives the constant a node of its own: a graph output must not be a bare initializer.
+        return hidden, self.e0_rows + 0.0, context
+
+
+class SegmentGraph(nn.Module):
+    """Blocks first_block+1 .. last_block: hidden [1, L, D], e0 [2, 6, D], context [1, T, D]
+    -> hidden_out [1, L, D]. RoPE tables and the first-frame token count are constants."""
+
+    def __init__(self, model: AdaptiveWAM, first_block: int, last_block: int):
+        super().__init__()
+        backbone = model.backbone
+        if not 0 <= first_block < last_block <= len(backbone.blocks):
+            raise ValueError(f"segment ({first_block}, {last_block}] outside 0..{len(backbone.blocks)}")
+        self.blocks = nn.ModuleList(backbone.blocks[first_block:last_block])
+        grid = token_grid(model.cfg)
+        self.n_first = grid[1] * grid[2]
+        cos, sin = backbone.rope(grid)
+        self.register_buffer("rope_cos", cos.detach().clone())
+        self.register_buffer("rope_sin", sin.detach().clone())
+
+    def forward(self, hidden, e0, context):
+        x = hidden
+        for block in self.blocks:
+            x = block(x, e0, self.n_first, context, self.rope_cos, self.rope_sin)
+        return x
+
+
+class HeadGraph(nn.Module):
+    """hidden [1, L, D], ego_status [1, 8], history [1, 12], noise_init [1, 8, 3], noise_steps [1, 5, 8, 3]
+    -> trajectory [1, 8, 3] (metres, radians): projection + all DDIM steps of one exit's head."""
+
+    def __init__(self, model: AdaptiveWAM, exit_block: int):
+        super().__init__()
+        self.head = model.head_for(exit_block)
+
+    def forward(self, hidden, ego_status, history, noise_init, noise_steps):
+        return self.head.sample(hidden, ego_status, history, noise_init, noise_steps)
+
+
+class ScorerImageGraph(nn.Module):
+    """image [1, 3, Hs, Ws] ImageNet-normalised -> image_feature [1, Fs] = [CLS, mean patch token]."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        self.encoder = model.scorer.encoder
+        with torch.no_grad():
+            pos = self.encoder.fixed_pos_embed()
+        self.register_buffer("fixed_pos_embed", pos.detach().clone())
+
+    def forward(self, image):
+        tokens = self.encoder.forward_tokens(image, pos_embed=self.fixed_pos_embed)
+        return torch.cat([tokens[:, 0], tokens[:, 1:].mean(dim=1)], dim=-1)
+
+
+class ScorerTrajGraph(nn.Module):
+    """image_feature [1, Fs], trajectories [N, 8, 3] -> components [N, 6] (sigmoid; nc, dac, ddc, ttc, ep, comf).
+
+    Holds the whole scorer but reads only its trajectory MLP and heads; the exporter drops the unused
+    image-encoder weights (checked by the bundle's parameter table)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        self.scorer = model.scorer
+
+    def forward(self, image_feature, trajectories):
+        return self.scorer.components(image_feature, trajectories)
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One graph of a bundle: its name, kind (a GRAPH_IO key) and the wrapper that computes it."""
+
+    name: str
+    kind: str
+    module: nn.Module
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return GRAPH_IO[self.kind][0]
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return GRAPH_IO[self.kind][1]
+
+    @property
+    def dynamic_dims(self) -> dict[str, dict[int, str]]:
+        return DYNAMIC_DIMS.get(self.kind, {})
+
+    def __call__(self, inputs: dict) -> dict:
+        """Run the wrapper on {input name: tensor} -> {output name: tensor} (no grad)."""
+        with torch.no_grad():
+            out = self.module(*(inputs[name] for name in self.input_names))
+        if not isinstance(out, tuple):
+            out = (out,)
+        return dict(zip(self.output_names, out))
+
+
+def build_graphs(model: AdaptiveWAM) -> list[GraphSpec]:
+    """Every graph of the bundle for `model`, in run order: text, image encoder, prologue, scorer image,
+    then per exit its segment and head, then the trajectory scorer. The model is put in eval mode."""
+    model = model.eval()
+    cfg = model.cfg
+    graphs = []
+    if model.text_encoder is not None:
+        graphs.append(GraphSpec("text_encoder", "text_encoder", TextEncoderGraph(model)))
+    graphs.append(GraphSpec("image_encoder", "image_encoder", ImageEncoderGraph(model)))
+    graphs.append(GraphSpec("prologue", "prologue", PrologueGraph(model)))
+    graphs.append(GraphSpec("scorer_image", "scorer_image", ScorerImageGraph(model)))
+    previous = 0
+    for exit_block in cfg.exits:
+        graphs.append(GraphSpec(segment_name(previous, exit_block), "segment",
+                                SegmentGraph(model, previous, exit_block)))
+        graphs.append(GraphSpec(head_name(exit_block), "head", HeadGraph(model, exit_block)))
+        previous = exit_block
+    graphs.append(GraphSpec("scorer_traj", "scorer_traj", ScorerTrajGraph(model)))
+    for spec in graphs:
+        spec.module.eval()
+    return graphs
