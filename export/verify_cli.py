@@ -1,0 +1,77 @@
+"""`awam verify BUNDLE [--checkpoint CKPT] [--seeds N] [--json]`.
+
+With --checkpoint: PyTorch against onnxruntime per graph and end to end (export.verify; imports torch).
+Without: the bundle against its own fixtures with the runtime alone (runtime.fixtures_check; torch is
+never imported on this path), what a vehicle-side CI runs. Exit status: 0 pass, 1 beyond tolerances,
+2 refused (bad bundle, bad model, bad arguments).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+EPILOG = """\
+--checkpoint takes a .safetensors checkpoint or random-init:PRESET:SEED, the model that
+`awam export --config PRESET --random-init --seed SEED` exported.
+
+examples:
+  awam verify B --checkpoint random-init:tiny:0      # PyTorch vs onnxruntime
+  awam verify B --checkpoint model.safetensors --seeds 4 --json
+  awam verify B                                      # fixtures only, no torch needed
+"""
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = EPILOG
+    parser.add_argument("bundle", metavar="BUNDLE", help="bundle directory written by awam export")
+    parser.add_argument("--checkpoint", metavar="CKPT",
+                        help="the model the bundle was exported from: a checkpoint or random-init:PRESET:SEED")
+    parser.add_argument("--seeds", type=int, default=2, metavar="N",
+                        help="fresh seeded frames besides the fixtures (with --checkpoint; default: 2)")
+    parser.add_argument("--trajectory-tol-m", type=float, default=0.01,
+                        help="end-to-end trajectory tolerance in metres (default: 0.01)")
+    parser.add_argument("--q-tol", type=float, default=0.05, help="end-to-end Q tolerance in points (default: 0.05)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def _print(report: dict, as_json: bool, formatter) -> None:
+    print(json.dumps(report, indent=1, allow_nan=True) if as_json else formatter(report))
+
+
+def run(args) -> int:
+    from runtime.bundle import BundleError
+
+    if args.checkpoint is None:
+        from runtime.fixtures_check import check_bundle_fixtures, format_report
+
+        try:
+            report = check_bundle_fixtures(args.bundle, json=args.json)
+        except BundleError as exc:
+            print(f"awam verify: refused {args.bundle}: {exc}", file=sys.stderr)
+            return 2
+        _print(report, args.json, format_report)
+        return 0 if report["ok"] else 1
+
+    if args.seeds < 0:
+        print(f"awam verify: --seeds must be >= 0, got {args.seeds}", file=sys.stderr)
+        return 2
+    if not (args.trajectory_tol_m > 0 and args.q_tol > 0):
+        print("awam verify: tolerances must be > 0", file=sys.stderr)
+        return 2
+    from export.reference import ModelSourceError, load_model
+    from export.verify import VerifyError, format_report, verify_bundle
+
+    try:
+        model, source = load_model(args.checkpoint)
+        report = verify_bundle(args.bundle, model, source, seeds=args.seeds, traj_tol_m=args.trajectory_tol_m,
+                               q_tol=args.q_tol, progress_stream=sys.stderr)
+    except (ModelSourceError, VerifyError) as exc:
+        print(f"awam verify: {exc}", file=sys.stderr)
+        return 2
+    except BundleError as exc:
+        print(f"awam verify: refused {args.bundle}: {exc}", file=sys.stderr)
+        return 2
+    _print(report, args.json, format_report)
+    return 0 if report["ok"] else 1
