@@ -88,12 +88,10 @@ def render_frame(rasters: RoadRasters, pose: np.ndarray, agent_poses: np.ndarray
     c, s = np.cos(pose[2]), np.sin(pose[2])
     gx, gy = view["ground_x"], view["ground_y"]
     world = np.stack([pose[0] + c * gx - s * gy, pose[1] + s * gx + c * gy], axis=-1)
-    road = rasters.lookup(rasters.road, world) > 0
-    marking = road & (rasters.lookup(rasters.markings, world) > 0)
-    surface = road.astype(np.int64) + marking  # 0 grass, 1 asphalt, 2 marking
-    image = view["ground_palette"][surface, view["pixel_index"]]
-    image = np.where(view["is_ground"][:, None], image, view["sky"]).reshape(height, width, 3)
-    image = np.ascontiguousarray(image)
+    row, col, inside = rasters.cells(world)
+    surface = (rasters.road[row, col] + (rasters.road[row, col] & rasters.markings[row, col])) * inside
+    surface = np.where(view["is_ground"], surface.astype(np.int64), 3)  # 0 grass, 1 asphalt, 2 marking, 3 sky
+    image = view["palette"][surface * view["pixels"] + view["pixel_index"]].reshape(height, width, 3)
     _draw_vehicles(image, pose, agent_poses, agent_size, intrinsics.astype(np.float64),
                    camera_to_ego.astype(np.float64))
     return image
@@ -109,8 +107,9 @@ def _view(intrinsics_bytes: bytes, extrinsics_bytes: bytes, width: int, height: 
     ground_palette = np.round(palette[:, None, :] * (1.0 - fog[None]) + HAZE * fog[None]).astype(np.uint8)
     sky = np.round(SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * np.sqrt(elevation.reshape(-1, 1))).astype(np.uint8)
     flat = np.nan_to_num(ground.reshape(-1, 2), nan=1e9)
-    return {"ground_x": flat[:, 0], "ground_y": flat[:, 1], "is_ground": is_ground, "sky": sky,
-            "ground_palette": ground_palette, "pixel_index": np.arange(width * height)}
+    palette_per_pixel = np.concatenate([ground_palette.reshape(-1, 3), sky], axis=0)  # [4 * pixels, 3]
+    return {"ground_x": flat[:, 0], "ground_y": flat[:, 1], "is_ground": is_ground, "palette": palette_per_pixel,
+            "pixels": width * height, "pixel_index": np.arange(width * height)}
 
 
 def project_points(points_ego: np.ndarray, intrinsics: np.ndarray, camera_to_ego: np.ndarray):
