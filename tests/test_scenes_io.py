@@ -92,3 +92,14 @@ def test_iter_scenes_sorted_and_strict(tmp_path):
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(SceneFileError, match="notes.txt: not a scene file"):
         list(iter_scenes(tmp_path))
+
+
+def test_scenes_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, scenes.cli, scenes.io, scenes.evaluator, scenes.simulator, scenes.dataset, scenes.bev, "
+            "scenes.camera; print('torch' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
