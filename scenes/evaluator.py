@@ -55,8 +55,26 @@ def evaluate(scene: Scene, trajectories: np.ndarray) -> dict[str, np.ndarray]:
         raise ValueError(f"trajectories must be [N, {FUTURE_POSES}, 3], got {list(trajectories.shape)}")
     if not np.all(np.isfinite(trajectories)):
         raise ValueError("trajectories contain non-finite values")
-    n = trajectories.shape[0]
-    proposals = np.concatenate([trajectories.astype(np.float64), scene.expert_trajectory[None].astype(np.float64)])
+    if "expert_reference" not in scene._cache:  # the EP reference: the expert's masked progress, once per scene
+        expert = _raw_metrics(scene, scene.expert_trajectory[None].astype(np.float64))
+        scene._cache["expert_reference"] = float(expert["progress"][0] * expert["nc"][0] * expert["dac"][0])
+    reference = scene._cache["expert_reference"]
+    raw = _raw_metrics(scene, trajectories.astype(np.float64))
+    nc, dac = raw["nc"], raw["dac"]
+    multiplier = nc * dac
+    masked = raw["progress"] * multiplier
+    best = np.maximum(masked, reference)
+    ep = np.where(best > PROGRESS_THRESHOLD_M, masked / np.maximum(best, 1e-9), 1.0)
+    ep = np.where(multiplier == 0, 0.0, ep)
+    score = multiplier * (5 * raw["ttc"] + 5 * ep + 2 * raw["comfort"]) / 12.0
+    values = {"no_at_fault_collisions": nc, "drivable_area_compliance": dac, "ego_progress": ep,
+              "time_to_collision_within_bound": raw["ttc"], "comfort": raw["comfort"],
+              "driving_direction_compliance": raw["ddc"], "score": score}
+    return {name: np.asarray(values[name], np.float64) for name in COLUMNS}
+
+
+def _raw_metrics(scene: Scene, proposals: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-proposal nc, dac, ttc, ddc, comfort (float64 [P]) and raw progress_m."""
     states = rollout_states(proposals, scene.ego_velocity_mps)  # [P, 41, 3] rear axle
     centres = rear_axle_to_center(states, scene.rear_axle_to_center_m)
     corners = box_corners(centres, scene.ego_length_m, scene.ego_width_m)  # [P, 41, 4, 2]
@@ -64,23 +82,10 @@ def evaluate(scene: Scene, trajectories: np.ndarray) -> dict[str, np.ndarray]:
     speed = np.linalg.norm(velocity, axis=-1)
     rasters = road_rasters(scene)
     corner_ok = rasters.is_drivable(corners)  # [P, 41, 4]
-    dac = corner_ok.all(axis=(1, 2)).astype(np.float64)
-    nc = _no_at_fault_collisions(scene, centres, corners, speed, corner_ok.all(axis=2))
-    ttc = _time_to_collision(scene, centres, speed)
-    ddc = _driving_direction(rasters, centres)
-    comfort = _comfort(states)
-    progress = _progress(scene, centres)
-    multiplier = nc * dac
-    masked = progress * multiplier
-    reference = masked[-1]
-    best = np.maximum(masked, reference)
-    ep = np.where(best > PROGRESS_THRESHOLD_M, masked / np.maximum(best, 1e-9), 1.0)
-    ep = np.where(multiplier == 0, 0.0, ep)
-    score = multiplier * (5 * ttc + 5 * ep + 2 * comfort) / 12.0
-    values = {"no_at_fault_collisions": nc, "drivable_area_compliance": dac, "ego_progress": ep,
-              "time_to_collision_within_bound": ttc, "comfort": comfort, "driving_direction_compliance": ddc,
-              "score": score}
-    return {name: values[name][:n].astype(np.float64) for name in COLUMNS}
+    return {"dac": corner_ok.all(axis=(1, 2)).astype(np.float64),
+            "nc": _no_at_fault_collisions(scene, centres, corners, speed, corner_ok.all(axis=2)),
+            "ttc": _time_to_collision(scene, centres, speed), "ddc": _driving_direction(rasters, centres),
+            "comfort": _comfort(states), "progress": _progress(scene, centres)}
 
 
 def components(result: dict[str, np.ndarray]) -> np.ndarray:
