@@ -22,7 +22,9 @@ import onnx
 from export.graphs import build_graphs
 from export.onnx_export import (DEFAULT_EXTERNAL_THRESHOLD_BYTES, DEFAULT_OPSET, export_graph, file_sha256,
                                 file_size)
-from export.reference import Frame, graph_cases, plan_cases, preprocessing_spec, random_frame, reference_plan
+from export.reference import (Frame, frame_plan_cases, graph_cases, plan_cases, preprocessing_spec, random_frame,
+                              reference_plan)
+from export.out_dir import BundleWriteError, check_out_dir
 from runtime.manifest import FORMAT, SCHEMA_VERSION, sign
 
 FIXTURES_FORMAT = "adaptive-wam-fixtures"
@@ -47,8 +49,6 @@ tolerance of 0.01 m; scorer_traj's (components in [0, 1]) keeps a Q error far be
 END_TO_END_TOLERANCES = {"trajectory_m": 0.01, "q_points": 0.05}
 
 
-class BundleWriteError(RuntimeError):
-    """The output directory cannot take a bundle (message names it and says why)."""
 
 
 @dataclass
@@ -90,22 +90,12 @@ def _mib(size: int) -> str:
 def prepare_out_dir(out_dir: Path) -> None:
     """Create `out_dir`, or empty an existing bundle's own entries; refuse a non-empty non-bundle dir."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise BundleWriteError(f"{out_dir}: exists and is not a directory")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        manifest = out_dir / "manifest.json"
-        try:
-            is_bundle = json.loads(manifest.read_text(encoding="utf-8")).get("format") == FORMAT
-        except (OSError, ValueError, AttributeError):
-            is_bundle = False
-        if not is_bundle:
-            raise BundleWriteError(f"{out_dir}: not empty and not a bundle (no manifest.json of format "
-                                   f"{FORMAT!r}); refusing to write into it")
+    if check_out_dir(out_dir):
         for entry in ("graphs", "fixtures"):
             if (out_dir / entry).is_symlink():
                 raise BundleWriteError(f"{out_dir / entry}: is a symbolic link; refusing to clear it")
             shutil.rmtree(out_dir / entry, ignore_errors=True)
-        manifest.unlink()
+        (out_dir / "manifest.json").unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
 
 
@@ -173,7 +163,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     frames = [random_frame(cfg, FIXTURE_SEED_BASE + k) for k in range(max(fixture_frames, 1))]
     cases = graph_cases(graphs, cfg, frames[0])
     e2e = plan_cases(cfg.exits, eta) if fixture_frames else []
-    total = len(graphs) + len(frames[:fixture_frames]) * len(e2e) + 1
+    total = len(graphs) + len(frames[:fixture_frames]) * (len(e2e) + 1) + 1
     done = 0
     summary = BundleSummary(out_dir=root)
 
@@ -234,13 +224,14 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
                  **{f"out/{k}": v for k, v in outputs.items()})
         index["graphs"][name] = rel
     for k, frame in enumerate(frames[:fixture_frames]):
-        for case in e2e:
+        for case in frame_plan_cases(model, frame, e2e):
             _progress(progress_stream, done, total, f"plan frame {k} {case.name}", start)
             rel = f"fixtures/plan_{len(index['plans']):03d}.npz"
             write_plan_fixture(root / rel, frame, reference_plan(model, frame, case))
             index["plans"].append({"name": f"frame{k} {case.name}", "file": rel, "mode": case.mode,
                                    "eta": case.eta, "exit": case.exit, "seed": frame.seed})
             done += 1
+        done = len(graphs) + (k + 1) * (len(e2e) + 1)
     (fixtures / "index.json").write_text(json.dumps(index, indent=1) + "\n", encoding="utf-8")
     summary.fixture_plans = len(index["plans"])
 

@@ -59,16 +59,19 @@ def _model_source(args) -> str:
 
 
 def run(args) -> int:
+    from export.out_dir import BundleWriteError, check_out_dir
+
     try:
         spec = _model_source(args)
         if args.fixtures < 0:
             raise ValueError(f"--fixtures must be >= 0, got {args.fixtures}")
         if args.external_threshold_mb is not None and not args.external_threshold_mb > 0:
             raise ValueError(f"--external-threshold-mb must be > 0, got {args.external_threshold_mb}")
-    except ValueError as exc:
+        check_out_dir(args.out)
+    except (ValueError, BundleWriteError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
-    from export.bundle_writer import BundleWriteError, bundle_size, write_bundle
+    from export.bundle_writer import bundle_size, write_bundle
     from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES
     from export.reference import ModelSourceError, load_model
 

@@ -193,6 +193,32 @@ def plan_cases(exits, manifest_eta: float, etas=DEFAULT_ETAS) -> list[PlanCase]:
             + [PlanCase("full"), PlanCase("trace")])
 
 
+def stopping_eta(trace_qs, margin: float = 0.5) -> float | None:
+    """An eta at which adaptive mode stops strictly between the first and the last exit, for a frame whose
+    trace gave `trace_qs` (Q per exit, in exit order): the midpoint of the largest rise of the best-so-far Q
+    after the first exit, if that rise exceeds 2 * margin points (so no Q lies within margin of eta);
+    None when the best-so-far never rises enough (e.g. the first exit is already the best)."""
+    best, rises = None, []
+    for i, q in enumerate(float(q) for q in trace_qs):
+        if best is not None and q > best:
+            rises.append((q - best, i, best, q))
+        best = q if best is None or q > best else best
+    rises = [r for r in rises if r[1] < len(trace_qs) - 1 and r[0] > 2 * margin] or \
+        [r for r in rises if r[0] > 2 * margin]
+    if not rises:
+        return None
+    _, _, low, high = max(rises)
+    return round((low + high) / 2, 3)
+
+
+def frame_plan_cases(model, frame: Frame, cases: list[PlanCase]) -> list[PlanCase]:
+    """`cases` plus, when the frame's trace allows one, adaptive at a `stopping_eta` (stops mid-way)."""
+    eta = stopping_eta([a.q for a in reference_plan(model, frame, PlanCase("trace")).attempts])
+    if eta is None or any(c.mode == "adaptive" and c.eta == eta for c in cases):
+        return list(cases)
+    return list(cases) + [PlanCase("adaptive", eta=eta)]
+
+
 def reference_plan(model, frame: Frame, case: PlanCase):
     """models.planner.plan on a frame preprocessed exactly as the runtime does -> models.planner.PlanResult."""
     from models.planner import PlanInputs, plan

@@ -219,7 +219,7 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     import json
 
     from export.graphs import build_graphs
-    from export.reference import DEFAULT_ETAS, graph_cases, plan_cases, random_frame, reference_plan
+    from export.reference import DEFAULT_ETAS, frame_plan_cases, graph_cases, plan_cases, random_frame, reference_plan
     from runtime.planner import Runtime
 
     bundle = load_bundle(bundle_dir)
@@ -254,7 +254,7 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     for origin, frames in (("fixture", fixture_frames), ("fresh", fresh)):
         for frame in frames:
             tick(f"frame seed {frame.seed}")
-            for case in cases:
+            for case in frame_plan_cases(model, frame, cases):
                 reference = reference_plan(model, frame, case)
                 ours = runtime.plan(frame.image, frame.ego_history, frame.command, seed=frame.seed,
                                     mode=case.mode, eta=case.eta, exit=case.exit)

@@ -1,0 +1,263 @@
+"""awam export -> checked graphs -> awam verify (PyTorch vs onnxruntime, and fixtures only).
+
+The tiny preset is exported once per module through the real command line (subprocess) into a temporary
+directory; the slow parts (export, end-to-end verify) run once and several tests read their results.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+AWAM = [sys.executable, "-m", "awam"]
+SEED = 0
+SOURCE = f"random-init:tiny:{SEED}"
+
+
+def _awam(*args, check=True, env=None, timeout=900) -> subprocess.CompletedProcess:
+    result = subprocess.run([*AWAM, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    if check and result.returncode != 0:
+        raise AssertionError(f"awam {' '.join(args)} -> {result.returncode}\n{result.stdout}\n{result.stderr}")
+    return result
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "B"
+    result = _awam("export", "--config", "tiny", "--random-init", "--seed", str(SEED), "--out", str(out),
+                   "--fixtures", "1")
+    assert "total" in result.stdout and "segment_22_30" in result.stdout  # the summary table
+    assert "export [" in result.stderr  # the progress bar
+    return out
+
+
+@pytest.fixture(scope="module")
+def manifest(bundle) -> dict:
+    return json.loads((bundle / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def model():
+    from export.reference import load_model
+
+    return load_model(SOURCE)[0]
+
+
+@pytest.fixture(scope="module")
+def verify_report(bundle) -> dict:
+    result = _awam("verify", str(bundle), "--checkpoint", SOURCE, "--seeds", "1", "--json", check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return json.loads(result.stdout)
+
+
+# --- the written bundle ---------------------------------------------------------------------------------
+
+def test_every_graph_is_checker_clean_standard_and_matches_its_manifest_entry(bundle, manifest):
+    from export.onnx_export import check_graph_file, file_sha256, read_io_signature
+
+    cfg = manifest["model"]["config"]
+    expected = {"text_encoder", "image_encoder", "prologue", "scorer_image", "scorer_traj"}
+    previous = 0
+    for b in cfg["exits"]:
+        expected |= {f"segment_{previous}_{b}", f"head_{b}"}
+        previous = b
+    assert set(manifest["graphs"]) == expected
+    assert manifest["opset"] == 18 and manifest["eta"] == {"value": 90.0, "provenance": {"source": "default"}}
+    assert manifest["model"]["source"] == SOURCE
+    for name, entry in manifest["graphs"].items():
+        path = bundle / entry["file"]
+        check_graph_file(path, opset=18, expect_external=False)  # checker, domains, no float64/complex
+        assert entry["sha256"] == file_sha256(path) and entry["size"] == path.stat().st_size
+        inputs, outputs = read_io_signature(path)
+        assert [t.to_dict() for t in inputs] == entry["inputs"], name
+        assert [t.to_dict() for t in outputs] == entry["outputs"], name
+        assert entry["external_data"] == [] and entry["tolerance"]["atol"] > 0
+    assert manifest["graphs"]["scorer_traj"]["inputs"][1]["shape"] == ["N", 8, 3]
+    from runtime.manifest import canonical_sha256
+    assert manifest["manifest_sha256"] == canonical_sha256(manifest)
+
+
+def test_graph_check_rejects_float64_and_custom_domains(tmp_path):
+    from onnx import TensorProto, helper
+
+    from export.onnx_export import ExportCheckError, check_graph_file
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])
+    double = helper.make_graph([helper.make_node("Cast", ["x"], ["d"], to=TensorProto.DOUBLE),
+                                helper.make_node("Cast", ["d"], ["y"], to=TensorProto.FLOAT)], "g", [x], [y])
+    path = tmp_path / "double.onnx"
+    onnx.save(helper.make_model(double, opset_imports=[helper.make_opsetid("", 18)]), path)
+    with pytest.raises(ExportCheckError, match="double.onnx: .*float64"):
+        check_graph_file(path, opset=18)
+    custom = helper.make_graph([helper.make_node("Fancy", ["x"], ["y"], domain="com.example")], "g", [x], [y])
+    path = tmp_path / "custom.onnx"
+    onnx.save(helper.make_model(custom, opset_imports=[helper.make_opsetid("", 18),
+                                                       helper.make_opsetid("com.example", 1)]), path)
+    with pytest.raises(ExportCheckError, match="custom.onnx: .*non-standard"):
+        check_graph_file(path, opset=18)
+    with pytest.raises(ExportCheckError, match="opset is 18, expected 17"):
+        check_graph_file(tmp_path / "double.onnx", opset=17)
+
+
+def test_wrappers_compute_what_the_model_computes(model):
+    import torch
+
+    from export.graphs import build_graphs
+
+    graphs = {g.name: g for g in build_graphs(model)}
+    cfg = model.cfg
+    torch.manual_seed(3)
+    z0 = torch.randn(1, cfg.image_encoder.z_dim, 1, *cfg.camera.latent_hw)
+    noise = torch.randn(cfg.image_encoder.z_dim, cfg.camera.latent_frames - 1, *cfg.camera.latent_hw)
+    text = torch.randn(1, cfg.text.n_tokens, cfg.backbone.text_dim)
+    out = graphs["prologue"]({"latent": z0, "video_noise": noise, "text_context": text})
+    state = model.prologue(None, noise, z0=z0, text_features=text)
+    assert torch.equal(out["hidden"], state.tokens) and torch.equal(out["e0"], state.e0)
+    assert torch.equal(out["context"], state.context)
+    seg = graphs["segment_5_9"]({"hidden": state.tokens, "e0": state.e0, "context": state.context})
+    assert torch.equal(seg["hidden_out"], model.run_segment(state, state.tokens, 5, 9))
+    image = torch.randn(1, 3, cfg.scorer.height, cfg.scorer.width)
+    feature = graphs["scorer_image"]({"image": image})["image_feature"]
+    torch.testing.assert_close(feature, model.scorer.image_feature(image), rtol=0, atol=1e-6)
+
+
+def test_export_is_deterministic(bundle, manifest):
+    """Re-exporting graphs of the same seed on the same inputs gives byte-identical files."""
+    import torch
+
+    from export.graphs import build_graphs
+    from export.onnx_export import export_graph, file_sha256
+    from export.reference import load_model
+
+    fresh = {g.name: g for g in build_graphs(load_model(SOURCE)[0])}
+    for name in ("prologue", "segment_15_18", "scorer_traj"):
+        with np.load(bundle / "fixtures" / f"graph_{name}.npz", allow_pickle=False) as data:
+            inputs = {k: torch.from_numpy(data[f"in/{k}"]) for k in fresh[name].input_names}
+        spec = fresh[name]
+        again = export_graph(spec.module, inputs, list(spec.output_names), bundle.parent / "again" / f"{name}.onnx",
+                             dynamic_dims=spec.dynamic_dims)
+        assert file_sha256(again.path) == manifest["graphs"][name]["sha256"], name
+
+
+def test_forced_external_data_loads_in_the_runtime_and_matches(bundle, manifest, model, tmp_path):
+    """One graph re-exported with external data into a copy of the bundle: the runtime validates it and
+    its output equals PyTorch's."""
+    import onnxruntime as ort
+    import torch
+
+    from export.bundle_writer import _file_entry
+    from export.graphs import build_graphs
+    from export.onnx_export import check_graph_file, export_graph
+    from runtime.bundle import load_bundle
+    from runtime.manifest import sign
+
+    copy = tmp_path / "B"
+    shutil.copytree(bundle, copy)
+    spec = {g.name: g for g in build_graphs(model)}["segment_15_18"]
+    with np.load(copy / "fixtures" / "graph_segment_15_18.npz", allow_pickle=False) as data:
+        inputs = {k: data[f"in/{k}"] for k in spec.input_names}
+    exported = export_graph(spec.module, {k: torch.from_numpy(v) for k, v in inputs.items()},
+                            list(spec.output_names), copy / "graphs" / "segment_15_18.onnx", external="always")
+    data_file = copy / "graphs" / "segment_15_18.onnx.data"
+    assert exported.external_data == (data_file,) and data_file.stat().st_size > 1_000_000
+    assert (copy / "graphs" / "segment_15_18.onnx").stat().st_size < 200_000  # weights moved out
+    check_graph_file(exported.path, opset=18, expect_external=True)
+    locations = {e.value for t in onnx.load(str(exported.path), load_external_data=False).graph.initializer
+                 for e in t.external_data if e.key == "location"}
+    assert locations == {"segment_15_18.onnx.data"}
+
+    entry = manifest["graphs"]["segment_15_18"]
+    entry.update(_file_entry(copy, exported.path))
+    entry["external_data"] = [_file_entry(copy, data_file)]
+    (copy / "manifest.json").write_text(json.dumps(sign(manifest)))
+    loaded = load_bundle(copy)
+    assert [f.rel for f in loaded.graphs["segment_15_18"].external_data] == ["graphs/segment_15_18.onnx.data"]
+    session = ort.InferenceSession(loaded.graphs["segment_15_18"].file.path, providers=["CPUExecutionProvider"])
+    ours = session.run(["hidden_out"], inputs)[0]
+    ref = spec({k: torch.from_numpy(v) for k, v in inputs.items()})["hidden_out"].numpy()
+    np.testing.assert_allclose(ours, ref, atol=entry["tolerance"]["atol"], rtol=entry["tolerance"]["rtol"])
+
+
+# --- verify -----------------------------------------------------------------------------------------------
+
+def test_verify_with_the_model_passes_every_graph_and_every_mode(verify_report, manifest):
+    report = verify_report
+    assert report["ok"] and report["same_source"]
+    rows = report["graphs"]
+    assert {r["graph"] for r in rows} == set(manifest["graphs"])
+    for r in rows:
+        assert r["ok"] and r["cases"] == 2 and r["min_atol"] <= r["atol"], r
+        assert r["cosine"] > 0.9999 and np.isfinite(r["max_abs"]) and r["p99_abs"] <= r["max_abs"]
+    plans = report["plans"]
+    modes = {(p["mode"], p["eta"], p["exit"]) for p in plans}
+    exits = manifest["exits"]
+    assert {("fixed", None, b) for b in exits} <= modes
+    assert {("full", None, None), ("trace", None, None)} <= modes
+    assert {e for m, e, _ in modes if m == "adaptive"} >= {0.0, 50.0, 80.0, 90.0, 101.0}
+    assert {p["frame"] for p in plans} == {"fixture", "fresh"}
+    for p in plans:
+        assert p["ok"] and p["trajectory_max_m"] <= 0.01 and p["q_max_diff"] <= 0.05, p
+    eta0 = [p for p in plans if p["mode"] == "adaptive" and p["eta"] == 0.0]
+    assert all(p["exit_block"] == [exits[0], exits[0]] for p in eta0)  # eta = 0 stops at the first exit
+    assert report["summary"]["routing_agreement"] == 1.0 or report["summary"]["routing_forgiven"] > 0
+
+
+def test_verify_detects_a_different_model(bundle, manifest):
+    """Same config, other weights: the per-graph comparison must fail (verify can fail)."""
+    from export.graphs import build_graphs
+    from export.reference import load_model
+    from export.verify import _fixture_graph_cases, compare_graphs
+    from runtime.bundle import load_bundle
+
+    other = load_model("random-init:tiny:1")[0]
+    loaded = load_bundle(bundle)
+    rows = compare_graphs(loaded, build_graphs(other), [_fixture_graph_cases(loaded)])
+    bad = {r["graph"] for r in rows if not r["ok"]}
+    assert {"text_encoder", "image_encoder", "scorer_image", "segment_0_5"} <= bad
+
+
+def test_verify_without_checkpoint_uses_no_torch(bundle):
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from awam.cli import main\n"
+            f"rc = main(['verify', {str(bundle)!r}, '--json'])\n"
+            "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None], 'torch imported'\n"
+            "sys.exit(rc)")
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    report = json.loads(result.stdout)
+    assert report["ok"] and report["graphs"] and report["plans"]
+
+
+def test_verify_refuses_a_tampered_bundle(bundle, tmp_path):
+    copy = tmp_path / "B"
+    shutil.copytree(bundle, copy)
+    graph = copy / "graphs" / "head_9.onnx"
+    raw = bytearray(graph.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    graph.write_bytes(bytes(raw))
+    result = _awam("verify", str(copy), check=False)
+    assert result.returncode == 2 and "head_9.onnx" in result.stderr and "sha256" in result.stderr
+
+
+# --- the command line -----------------------------------------------------------------------------------
+
+def test_export_refuses_a_non_bundle_directory_and_bad_arguments(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    result = _awam("export", "--config", "tiny", "--random-init", "--seed", "0", "--out", str(tmp_path), check=False)
+    assert result.returncode == 2 and "not a bundle" in result.stderr and (tmp_path / "notes.txt").exists()
+    result = _awam("export", "--config", "tiny", "--out", str(tmp_path / "x"), check=False)
+    assert result.returncode == 2 and "--random-init" in result.stderr
+    result = _awam("export", "--checkpoint", str(tmp_path / "missing.safetensors"), "--out", str(tmp_path / "y"),
+                   check=False)
+    assert result.returncode == 2 and "missing.safetensors" in result.stderr
+    result = _awam("verify", str(tmp_path / "nothing"), "--checkpoint", "random-init:tiny:x", check=False)
+    assert result.returncode == 2 and "random-init:PRESET:SEED" in result.stderr
