@@ -72,6 +72,22 @@ class SmoothIDM(IDMVehicle):
     DISTANCE_WANTED = 10.0
     TIME_WANTED = 1.5
     DELTA = 4.0
+    JERK_MAX_MPS3 = 4.0
+    """The IDM acceleration is rate-limited to this jerk (IDM alone jumps by several m/s^2 in one frame when
+    a leader appears or a junction must be yielded), and braking stops at zero speed (no reversing)."""
+
+    def act(self, action=None) -> None:
+        previous = getattr(self, "_last_acceleration_mps2", None)
+        super().act(action)
+        if self.crashed or not self.action:
+            return
+        wanted = float(self.action["acceleration"])
+        if previous is not None:
+            step = self.JERK_MAX_MPS3 / SIM_HZ
+            wanted = previous + float(np.clip(wanted - previous, -step, step))
+        wanted = max(wanted, -max(float(self.speed), 0.0) * SIM_HZ)  # brake to a stop, never into reverse
+        self.action["acceleration"] = wanted
+        self._last_acceleration_mps2 = wanted
 
 
 EGO_COLOR = (50, 200, 0)
@@ -156,6 +172,10 @@ def _install_expert(env, scenario: str, rng: np.random.Generator) -> SmoothIDM:
         ego.plan_route_to(str(rng.choice(["exs", "nxs", "wxs"])))
     elif scenario == "exit" and rng.uniform() < 0.5:
         ego.plan_route_to("exit")
+    if scenario == "two-way":
+        # MOBIL cannot see oncoming cars in lane a->b 0 (they drive b->a 0, drawn on top), so it would move
+        # there at once and stay against traffic: the expert keeps its right lane.
+        ego.enable_lane_change = False
     if scenario == "intersection":
         ego.speed = float(rng.uniform(4.0, 8.0))
         ego.target_speed = 6.0
