@@ -1,12 +1,22 @@
 """One file per Adaptive-WAM: a `.safetensors` file with the config JSON in its metadata.
 
-Metadata: {"format": "adaptive-wam-checkpoint", "version": "1", "config": AWAMConfig.to_json()}.
-Tensors: the model's state dict (prefixes backbone., image_encoder., text_encoder., heads.N., scorer.).
+Full checkpoint. Metadata: {"format": "adaptive-wam-checkpoint", "version": "1", "config":
+AWAMConfig.to_json()}. Tensors: the model's state dict (prefixes backbone., image_encoder., text_encoder.,
+heads.N., scorer.).
+
+Overlay checkpoint (the trained tensors only, on a seeded random-init base). Metadata as above plus
+"base": "random-init:PRESET:SEED" (the weights AdaptiveWAM(preset) gets right after
+torch.manual_seed(SEED), `random_init_model`) and "base_sha256": `state_dict_sha256` of the base tensors
+the overlay does NOT replace (the frozen part it was trained on). Tensors: a subset of the state dict.
+Loading rebuilds the base, refuses when its frozen part hashes differently (another torch build can draw
+other random weights), checks the overlay keys, shapes and dtypes, and loads them on top.
+
 Loading never unpickles: the header is JSON, the tensors raw bytes. A checkpoint is untrusted input;
 every refusal raises CheckpointError naming the file and the problem.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -14,11 +24,12 @@ from pathlib import Path
 import torch
 
 from models.awam import AdaptiveWAM
-from models.config import AWAMConfig
+from models.config import AWAMConfig, preset
 
 FORMAT = "adaptive-wam-checkpoint"
 VERSION = "1"
 MAX_LISTED = 5
+RANDOM_INIT_PREFIX = "random-init:"
 
 
 class CheckpointError(ValueError):
@@ -38,6 +49,70 @@ def save_checkpoint(model: AdaptiveWAM, path: str | os.PathLike) -> Path:
     return path
 
 
+def parse_random_init(spec: str) -> tuple[str, int]:
+    """'random-init:PRESET:SEED' -> (preset name, seed); ValueError naming the spec otherwise."""
+    parts = spec[len(RANDOM_INIT_PREFIX):].split(":") if spec.startswith(RANDOM_INIT_PREFIX) else []
+    if len(parts) != 2 or not parts[1].isdigit():
+        raise ValueError(f"{spec!r}: expected random-init:PRESET:SEED, e.g. random-init:tiny:0")
+    preset(parts[0])  # raises ValueError for an unknown preset
+    return parts[0], int(parts[1])
+
+
+def random_init_model(preset_name: str, seed: int) -> AdaptiveWAM:
+    """AdaptiveWAM(preset) built right after torch.manual_seed(seed), in eval mode; the caller's RNG state
+    is left untouched. The same weights as `awam export --config PRESET --random-init --seed SEED`
+    (reproducible with the same torch build only)."""
+    cfg = preset(preset_name)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        model = AdaptiveWAM(cfg)
+    return model.eval()
+
+
+def state_dict_sha256(state: dict[str, torch.Tensor], keys=None) -> str:
+    """sha256 over the tensors of `keys` (default all) in sorted key order: per tensor the key, its dtype,
+    its shape and its raw little-endian bytes (CPU, contiguous)."""
+    digest = hashlib.sha256()
+    for key in sorted(state if keys is None else keys):
+        tensor = state[key].detach().to("cpu").contiguous()
+        digest.update(f"{key}\0{tensor.dtype}\0{list(tensor.shape)}\0".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def save_overlay_checkpoint(model: AdaptiveWAM, base: str, keys, path: str | os.PathLike) -> Path:
+    """Write only the tensors `keys` of `model` on top of the base `random-init:PRESET:SEED`.
+
+    Refuses (ValueError) a base whose config differs from the model's, unknown keys, and a model whose
+    other tensors differ from the rebuilt base (the overlay would not reproduce the model).
+    """
+    from safetensors.torch import save_file
+    preset_name, seed = parse_random_init(base)
+    state = model.state_dict()
+    keys = sorted(set(keys))
+    unknown = sorted(set(keys) - set(state))
+    if unknown:
+        raise ValueError(f"overlay keys not in the model: {_listing(unknown)}")
+    base_model = random_init_model(preset_name, seed)
+    if base_model.cfg != model.cfg:
+        raise ValueError(f"base {base} has another config than the model ('{model.cfg.name}')")
+    base_state = base_model.state_dict()
+    frozen = sorted(set(base_state) - set(keys))
+    changed = [k for k in frozen if not torch.equal(base_state[k], state[k])]
+    if changed:
+        raise ValueError(f"{len(changed)} tensor(s) outside the overlay differ from the base {base}: "
+                         f"{_listing(changed)}")
+    path = Path(path)
+    tensors = {k: state[k].detach().to("cpu").contiguous().clone() for k in keys}
+    metadata = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_json(), "base": base,
+                "base_sha256": state_dict_sha256(base_state, frozen)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    save_file(tensors, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+    return path
+
+
 def _listing(names) -> str:
     names = sorted(names)
     more = f" and {len(names) - MAX_LISTED} more" if len(names) > MAX_LISTED else ""
@@ -46,6 +121,12 @@ def _listing(names) -> str:
 
 def read_header(path: str | os.PathLike) -> tuple[AWAMConfig, dict[str, tuple[tuple[int, ...], str]]]:
     """Validate the metadata and return (config, {key: (shape, dtype name)}) without reading weights."""
+    cfg, table, _ = read_header_metadata(path)
+    return cfg, table
+
+
+def read_header_metadata(path: str | os.PathLike):
+    """`read_header` plus the raw metadata dict (str -> str): (config, table, metadata)."""
     from safetensors import safe_open
     path = Path(path)
     if not path.is_file():
@@ -68,22 +149,29 @@ def read_header(path: str | os.PathLike) -> tuple[AWAMConfig, dict[str, tuple[tu
         cfg = AWAMConfig.from_dict(json.loads(metadata.get("config", "")))
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: invalid config in metadata: {exc}") from None
-    return cfg, table
+    return cfg, table, metadata
 
 
 _DTYPE_NAMES = {torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16", torch.float64: "F64",
                 torch.int64: "I64", torch.int32: "I32", torch.uint8: "U8", torch.bool: "BOOL"}
 
 
-def check_table(path, expected: dict[str, torch.Tensor], table: dict[str, tuple[tuple[int, ...], str]]) -> None:
-    """Refuse missing / unexpected keys and shape or dtype mismatches against the model built from the config."""
-    missing = set(expected) - set(table)
+def check_table(path, expected: dict[str, torch.Tensor], table: dict[str, tuple[tuple[int, ...], str]],
+                subset: bool = False) -> None:
+    """Refuse missing / unexpected keys and shape or dtype mismatches against the model built from the config.
+
+    subset=True (overlays): the table may hold any non-empty subset of the expected keys."""
+    missing = set() if subset else set(expected) - set(table)
     unexpected = set(table) - set(expected)
+    if subset and not table:
+        raise CheckpointError(f"{path}: overlay checkpoint holds no tensors")
     if missing:
         raise CheckpointError(f"{path}: {len(missing)} missing tensor(s): {_listing(missing)}")
     if unexpected:
         raise CheckpointError(f"{path}: {len(unexpected)} unexpected tensor(s): {_listing(unexpected)}")
     for key, ref in expected.items():
+        if key not in table:
+            continue
         shape, dtype = table[key]
         if shape != tuple(ref.shape):
             raise CheckpointError(f"{path}: tensor '{key}' has shape {list(shape)}, expected {list(ref.shape)}")
@@ -92,13 +180,41 @@ def check_table(path, expected: dict[str, torch.Tensor], table: dict[str, tuple[
             raise CheckpointError(f"{path}: tensor '{key}' has dtype {dtype}, expected {want}")
 
 
+def _overlay_base(path: Path, cfg: AWAMConfig, table, metadata: dict) -> AdaptiveWAM:
+    """The rebuilt base of an overlay checkpoint, after every header check."""
+    base = metadata["base"]
+    try:
+        preset_name, seed = parse_random_init(base)
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: metadata base: {exc}") from None
+    model = random_init_model(preset_name, seed)
+    if model.cfg != cfg:
+        raise CheckpointError(f"{path}: the config in the metadata is not the config of its base {base}")
+    state = model.state_dict()
+    check_table(path, state, table, subset=True)
+    want = metadata.get("base_sha256")
+    if not isinstance(want, str) or len(want) != 64:
+        raise CheckpointError(f"{path}: overlay metadata lacks a valid base_sha256")
+    got = state_dict_sha256(state, set(state) - set(table))
+    if got != want:
+        raise CheckpointError(f"{path}: the rebuilt base {base} has sha256 {got[:16]}..., the overlay was trained "
+                              f"on {want[:16]}... (another torch build draws other random weights; "
+                              f"torch {torch.__version__} here)")
+    return model
+
+
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> AdaptiveWAM:
-    """Build the model from the file's config and load every weight (strict), in eval mode."""
+    """Build the model from the file's config and load every weight (strict), in eval mode.
+
+    An overlay checkpoint (metadata "base") loads its tensors onto the rebuilt, hash-checked base."""
     from safetensors.torch import load_file
     path = Path(path)
-    cfg, table = read_header(path)
-    model = AdaptiveWAM(cfg)
-    check_table(path, model.state_dict(), table)
+    cfg, table, metadata = read_header_metadata(path)
+    if "base" in metadata:
+        model = _overlay_base(path, cfg, table, metadata)
+    else:
+        model = AdaptiveWAM(cfg)
+        check_table(path, model.state_dict(), table)
     try:
         tensors = load_file(str(path), device=str(device))
     except Exception as exc:
@@ -106,5 +222,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
         raise CheckpointError(f"{path}: non-finite values in {len(bad)} tensor(s): {_listing(bad)}")
-    model.load_state_dict(tensors, strict=True)
+    if "base" in metadata:
+        model.load_state_dict(tensors, strict=False)
+    else:
+        model.load_state_dict(tensors, strict=True)
     return model.to(device).eval()

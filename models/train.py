@@ -1,0 +1,393 @@
+"""Training recipe of the default model: six trajectory heads and the scorer's trajectory part on a frozen base.
+
+The base is `random-init:PRESET:SEED` (models.checkpoint.random_init_model): backbone, image encoder, text
+encoder and the scorer's ViT stay at their seeded random init (the paper freezes the base Wan weights and
+adapts them with LoRA; we only freeze). Trained: every `heads.N.*` tensor (projection included) and
+`scorer.traj_mlp.*`, `scorer.heads.*` (TRAINABLE_PREFIXES).
+
+Because the frozen part is fixed, every scene is pushed through it once (`precompute`): the hidden state
+[L, D] after each exit's block count (one backbone pass, the video noise of
+`runtime.noise.draw_plan_noise(config, scene.seed)`) and the scorer image feature [F]. Inputs are built
+exactly as the runtime builds them (export.reference.frame_inputs: runtime.preprocess, runtime.text).
+
+Actor: sum over exits of `TrajectoryHead.training_loss` (eps MSE, t ~ U{0..train_steps-1}) on the expert
+trajectories. Scorer: soft-label BCE-with-logits on the six evaluator components of detached trajectories
+(perturbations of the expert and reference candidates, plus head samples drawn at several points of
+training), one scorer update after every actor update. Deterministic per seed on one thread.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from models.awam import AdaptiveWAM
+from models.config import COMPONENTS
+from models.gamma import q_value
+from models.planner import head_inputs
+
+TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
+DEFAULT_BASE = "random-init:tiny:0"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch: int = 64
+    lr: float = 5e-4
+    lr_final_fraction: float = 0.1
+    """Cosine decay from lr to lr * lr_final_fraction."""
+    weight_decay: float = 1e-4
+    scorer_lr: float = 1e-3
+    scorer_batch: int = 256
+    head_sample_points: int = 4
+    """Times during training (evenly spaced, the last at the end) that head samples join the scorer pool."""
+    head_sample_scenes: int = 400
+    """Training scenes whose head samples (all exits) join the pool at each of those points."""
+    final_scorer_steps: int = 300
+    """Scorer-only steps after the last head samples joined the pool."""
+    seed: int = 0
+
+
+def trainable_keys(model: AdaptiveWAM) -> list[str]:
+    return [k for k in model.state_dict() if k.startswith(TRAINABLE_PREFIXES)]
+
+
+def freeze_base(model: AdaptiveWAM) -> list[torch.nn.Parameter]:
+    """requires_grad only on the trainable tensors; returns those parameters."""
+    params = []
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith(TRAINABLE_PREFIXES))
+        if p.requires_grad:
+            params.append(p)
+    return params
+
+
+# --------------------------------------------------------------------------------------------------------
+# Frozen features
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class SceneFeatures:
+    """Per-scene inputs of the trainable parts. N scenes, E exits, L tokens, D backbone width, F feature."""
+
+    exit_hidden: torch.Tensor
+    """[N, E, L, D] hidden state after each exit's block count."""
+    scorer_feature: torch.Tensor
+    """[N, F] scorer image feature."""
+    ego_status: torch.Tensor
+    """[N, 8]."""
+    history: torch.Tensor
+    """[N, 12]."""
+    expert: torch.Tensor
+    """[N, 8, 3] expert trajectory, metres / radians."""
+    head_noise_init: torch.Tensor
+    """[N, E, 8, 3] the plan noise of each exit (draw_plan_noise with the scene seed)."""
+    head_noise_steps: torch.Tensor
+    """[N, E, n_steps, 8, 3]."""
+    noise_seed: np.ndarray
+    """[N] int64 the draw_plan_noise seed (scene.seed)."""
+
+    def __len__(self) -> int:
+        return self.exit_hidden.shape[0]
+
+
+@torch.inference_mode()
+def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None, chunk: int = 32) -> SceneFeatures:
+    """The frozen pass of every scene: per-scene prologue (as the planner runs it), then the backbone blocks
+    batched over `chunk` scenes (the blocks treat batch rows independently; the time rows and RoPE tables
+    are the same for every scene). progress(iterable, total, label) wraps the chunk loop when given."""
+    from export.reference import Frame, frame_inputs
+
+    cfg = model.cfg
+    exits = tuple(cfg.exits)
+    rows = {k: [] for k in ("h", "f", "ego", "hist", "expert", "ni", "ns", "seed")}
+    starts = range(0, len(scenes), chunk)
+    for start in (progress(starts, len(starts), "features") if progress else starts):
+        tokens, contexts = [], []
+        for scene in scenes[start:start + chunk]:
+            frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command,
+                          seed=int(scene.seed))
+            x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(cfg, frame).items()}
+            text = model.text_features(x["token_ids"])
+            z0 = model.encode_image(x["backbone_image"])
+            state = model.prologue(None, x["video_noise"], z0=z0, text_features=text)
+            tokens.append(state.tokens)
+            contexts.append(state.context)
+            rows["f"].append(model.scorer.image_feature(x["scorer_image"])[0].clone())
+            rows["ego"].append(x["ego_status"][0])
+            rows["hist"].append(x["history"][0])
+            rows["expert"].append(torch.from_numpy(scene.expert_trajectory.astype(np.float32)))
+            rows["ni"].append(torch.stack([x[f"head_noise_init/{l}"] for l in exits]))
+            rows["ns"].append(torch.stack([x[f"head_noise_steps/{l}"] for l in exits]))
+            rows["seed"].append(int(scene.seed))
+        state = dataclasses.replace(state, tokens=torch.cat(tokens), context=torch.cat(contexts))
+        hidden, done, h = [], 0, state.tokens
+        for l in exits:
+            h = model.run_segment(state, h, done, l)
+            done = l
+            hidden.append(h.clone())
+        rows["h"].append(torch.stack(hidden, dim=1))
+    return SceneFeatures(exit_hidden=torch.cat(rows["h"]), scorer_feature=torch.stack(rows["f"]),
+                         ego_status=torch.stack(rows["ego"]), history=torch.stack(rows["hist"]),
+                         expert=torch.stack(rows["expert"]), head_noise_init=torch.stack(rows["ni"]),
+                         head_noise_steps=torch.stack(rows["ns"]), noise_seed=np.asarray(rows["seed"], np.int64))
+
+
+def slim(scene):
+    """The scene without its future camera frames (the evaluator never reads them; saves ~0.8 MB each)."""
+    return dataclasses.replace(scene, future_camera=scene.future_camera[:0])
+
+
+# --------------------------------------------------------------------------------------------------------
+# Candidates and their evaluator targets
+# --------------------------------------------------------------------------------------------------------
+
+def perturbations(scene, rng: np.random.Generator) -> np.ndarray:
+    """Reference and perturbed candidates [K, 8, 3] for scorer variety: the expert, constant velocity, hard
+    brake, lateral offsets of +-1 / +-2.5 m, the expert at 0.6x / 1.4x pace, and two noisy experts."""
+    from scenes.candidates import TIMES_S, constant_velocity, hard_brake, lateral_offset
+
+    expert = scene.expert_trajectory.astype(np.float32)
+    out = [expert, constant_velocity(scene), hard_brake(scene)]
+    out += [lateral_offset(scene, d) for d in (-2.5, -1.0, 1.0, 2.5)]
+    for pace in (0.6, 1.4):
+        slow = expert.copy()
+        slow[:, :2] *= pace
+        out.append(slow)
+    for _ in range(2):
+        walk = np.cumsum(rng.normal(0.0, 0.35, (8, 3)) * np.array([1.0, 1.0, 0.05]), axis=0)
+        out.append(expert + (walk * (TIMES_S[:, None] / TIMES_S[-1])).astype(np.float32))
+    return np.stack(out).astype(np.float32)
+
+
+def evaluate_components(scene, trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(components [K, 6] float32 in COMPONENTS order, PDM score [K] float64) from scenes.evaluator."""
+    from scenes.evaluator import components, evaluate
+
+    result = evaluate(scene, trajectories)
+    return components(result), np.asarray(result["score"], np.float64)
+
+
+@dataclass
+class ScorerPool:
+    """Detached trajectories with their evaluator components; scene index into the SceneFeatures."""
+
+    scene: list[np.ndarray] = field(default_factory=list)
+    traj: list[np.ndarray] = field(default_factory=list)
+    target: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, scene_index: int, traj: np.ndarray, target: np.ndarray) -> None:
+        self.scene.append(np.full(len(traj), scene_index, np.int64))
+        self.traj.append(np.asarray(traj, np.float32))
+        self.target.append(np.asarray(target, np.float32))
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return (torch.from_numpy(np.concatenate(self.scene)), torch.from_numpy(np.concatenate(self.traj)),
+                torch.from_numpy(np.concatenate(self.target)))
+
+
+@torch.no_grad()
+def sample_exits(model: AdaptiveWAM, feats: SceneFeatures, index: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    """Head trajectories [len(index), E, 8, 3] with each scene's plan noise (what plan() decodes)."""
+    out = []
+    for start in range(0, len(index), chunk):
+        idx = index[start:start + chunk]
+        per_exit = [head.sample(feats.exit_hidden[idx, i], feats.ego_status[idx], feats.history[idx],
+                                feats.head_noise_init[idx, i], feats.head_noise_steps[idx, i])
+                    for i, head in enumerate(model.heads)]
+        out.append(torch.stack(per_exit, dim=1))
+    return torch.cat(out)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class StepLog:
+    step: int
+    actor_loss: float
+    exit_losses: list[float]
+    scorer_loss: float | None
+
+
+def actor_loss(model: AdaptiveWAM, feats: SceneFeatures, idx: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """[E] per-exit eps MSE on a batch of scenes; t and noise drawn from gen."""
+    b = len(idx)
+    cfg = model.cfg.head
+    losses = []
+    for i, head in enumerate(model.heads):
+        t = torch.randint(0, cfg.train_steps, (b,), generator=gen)
+        noise = torch.randn(b, cfg.horizon, cfg.action_dim, generator=gen)
+        losses.append(head.training_loss(feats.exit_hidden[idx, i], feats.ego_status[idx], feats.history[idx],
+                                         feats.expert[idx], t, noise))
+    return torch.stack(losses)
+
+
+def scorer_loss(model: AdaptiveWAM, feats: SceneFeatures, pool: tuple, idx: torch.Tensor) -> torch.Tensor:
+    scene, traj, target = (t[idx] for t in pool)
+    logits = model.scorer.score_logits(feats.scorer_feature[scene], traj[:, None])[:, 0]
+    return F.binary_cross_entropy_with_logits(logits, target)
+
+
+def grow_pool(model, feats, scenes, pool: ScorerPool, gen: torch.Generator, n_scenes: int) -> None:
+    """Head samples of n_scenes random training scenes (all exits), evaluated, join the pool."""
+    idx = torch.randperm(len(feats), generator=gen)[:n_scenes]
+    trajs = sample_exits(model, feats, idx).numpy()
+    for j, i in enumerate(idx.tolist()):
+        comps, _ = evaluate_components(scenes[i], trajs[j])
+        pool.add(i, trajs[j], comps)
+
+
+def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
+          on_step: Callable[[StepLog], None] | None = None, on_phase: Callable[[str], None] | None = None,
+          progress: Callable | None = None) -> list[StepLog]:
+    """Train the heads and the scorer's trajectory part in place (alternating updates); returns the log
+    (one entry every 50 steps and the last). scenes[i] is the Scene of feats row i (for the evaluator)."""
+    torch.manual_seed(tc.seed)
+    gen = torch.Generator().manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    freeze_base(model)
+    model.train()
+    head_params = [p for p in model.heads.parameters()]
+    scorer_params = [p for n, p in model.scorer.named_parameters() if not n.startswith("encoder.")]
+    opt_actor = torch.optim.AdamW(head_params, lr=tc.lr, weight_decay=tc.weight_decay)
+    opt_scorer = torch.optim.AdamW(scorer_params, lr=tc.scorer_lr, weight_decay=tc.weight_decay)
+
+    def lr_at(step: int) -> float:
+        warm = min(1.0, (step + 1) / 100)
+        cos = 0.5 * (1 + math.cos(math.pi * step / max(1, tc.steps)))
+        return tc.lr * warm * (tc.lr_final_fraction + (1 - tc.lr_final_fraction) * cos)
+
+    pool = ScorerPool()
+    if on_phase:
+        on_phase("scoring perturbation candidates")
+    items = progress(range(len(scenes)), len(scenes), "candidates") if progress else range(len(scenes))
+    for i in items:
+        trajs = perturbations(scenes[i], rng)
+        pool.add(i, trajs, evaluate_components(scenes[i], trajs)[0])
+    pool_t = pool.tensors()
+    sample_at = {round(tc.steps * (k + 1) / tc.head_sample_points) for k in range(tc.head_sample_points)}
+    log: list[StepLog] = []
+    n = len(feats)
+    steps = progress(range(tc.steps), tc.steps, "train") if progress else range(tc.steps)
+    for step in steps:
+        for group in opt_actor.param_groups:
+            group["lr"] = lr_at(step)
+        idx = torch.randint(0, n, (tc.batch,), generator=gen)
+        losses = actor_loss(model, feats, idx, gen)
+        opt_actor.zero_grad(set_to_none=True)
+        losses.sum().backward()
+        opt_actor.step()
+
+        sidx = torch.randint(0, len(pool_t[0]), (tc.scorer_batch,), generator=gen)
+        s_loss = scorer_loss(model, feats, pool_t, sidx)
+        opt_scorer.zero_grad(set_to_none=True)
+        s_loss.backward()
+        opt_scorer.step()
+
+        if step % 50 == 0 or step == tc.steps - 1:
+            entry = StepLog(step, float(losses.sum().detach()), [float(v) for v in losses.detach()], float(s_loss.detach()))
+            log.append(entry)
+            if on_step:
+                on_step(entry)
+        if step + 1 in sample_at:
+            model.eval()
+            grow_pool(model, feats, scenes, pool, gen, min(tc.head_sample_scenes, n))
+            pool_t = pool.tensors()
+            model.train()
+    for _ in range(tc.final_scorer_steps):
+        sidx = torch.randint(0, len(pool_t[0]), (tc.scorer_batch,), generator=gen)
+        s_loss = scorer_loss(model, feats, pool_t, sidx)
+        opt_scorer.zero_grad(set_to_none=True)
+        s_loss.backward()
+        opt_scorer.step()
+    if tc.final_scorer_steps:
+        log.append(StepLog(tc.steps + tc.final_scorer_steps, log[-1].actor_loss if log else float("nan"),
+                           log[-1].exit_losses if log else [], float(s_loss.detach())))
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return log
+
+
+# --------------------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------------------
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation with average ranks for ties (nan when either side is constant)."""
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        order = np.argsort(x, kind="stable")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x), dtype=np.float64)
+        for value in np.unique(x):
+            tie = x == value
+            if tie.sum() > 1:
+                r[tie] = r[tie].mean()
+        return r
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+@torch.no_grad()
+def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes) -> dict:
+    """Val metrics (PDM scores x 100). Per exit: mean true score of the head trajectory (plan noise, DDIM
+    eta from the config), its mean Q; the expert and constant velocity; trace selection (argmax Q, earliest
+    on ties) and the oracle best exit; Spearman of Q vs true score over all (scene, exit) pairs."""
+    from scenes.candidates import constant_velocity
+
+    model.eval()
+    exits = list(model.cfg.exits)
+    trajs = sample_exits(model, feats, torch.arange(len(feats)))
+    comps_pred = model.scorer.components(feats.scorer_feature, trajs)  # [N, E, 6]
+    q = q_value(comps_pred, model.cfg.gamma).numpy()
+    true = np.zeros((len(feats), len(exits)))
+    expert, cv = np.zeros(len(feats)), np.zeros(len(feats))
+    for i, scene in enumerate(scenes):
+        cand = np.concatenate([trajs[i].numpy(), scene.expert_trajectory[None].astype(np.float32),
+                               constant_velocity(scene)[None]])
+        _, score = evaluate_components(scene, cand)
+        true[i], expert[i], cv[i] = score[:len(exits)], score[-2], score[-1]
+    pick = np.argmax(q, axis=1)  # first maximum: earliest exit on ties
+    rows = {f"exit {l}": {"score": 100 * float(true[:, j].mean()), "q_mean": float(q[:, j].mean()),
+                          "q_spearman": spearman(q[:, j], true[:, j])} for j, l in enumerate(exits)}
+    return {
+        "scenes": len(feats),
+        "per_exit": rows,
+        "expert": 100 * float(expert.mean()),
+        "constant_velocity": 100 * float(cv.mean()),
+        "best_q_exit": 100 * float(true[np.arange(len(feats)), pick].mean()),
+        "best_q_exit_histogram": {str(l): int((pick == j).sum()) for j, l in enumerate(exits)},
+        "oracle_exit": 100 * float(true.max(axis=1).mean()),
+        "q_spearman_all": spearman(q.reshape(-1), true.reshape(-1)),
+        "q_range": [float(q.min()), float(q.max())],
+        "components": list(COMPONENTS),
+    }
+
+
+def format_metrics(metrics: dict) -> str:
+    lines = [f"val scenes: {metrics['scenes']}", f"{'trajectory':<22}{'PDM':>8}{'mean Q':>9}{'Spearman':>10}"]
+    for name, row in metrics["per_exit"].items():
+        lines.append(f"{name:<22}{row['score']:>8.2f}{row['q_mean']:>9.2f}{row['q_spearman']:>10.3f}")
+    lines.append(f"{'expert':<22}{metrics['expert']:>8.2f}")
+    lines.append(f"{'constant velocity':<22}{metrics['constant_velocity']:>8.2f}")
+    lines.append(f"{'best-Q exit (trace)':<22}{metrics['best_q_exit']:>8.2f}   picks {metrics['best_q_exit_histogram']}")
+    lines.append(f"{'oracle exit':<22}{metrics['oracle_exit']:>8.2f}")
+    lines.append(f"Q vs score Spearman (all scene x exit pairs): {metrics['q_spearman_all']:.3f}; "
+                 f"Q range {metrics['q_range'][0]:.1f} .. {metrics['q_range'][1]:.1f}")
+    return "\n".join(lines)
+
+
+def elapsed_s(start: float) -> float:
+    return round(time.perf_counter() - start, 1)

@@ -1,0 +1,166 @@
+"""Training recipe and overlay checkpoints: round trip, refusals, a few real steps on fixture scenes, and the
+committed default checkpoint (loaded, not exported: the lead's demo test exports it)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from models.checkpoint import (CheckpointError, load_checkpoint, random_init_model, read_header_metadata,
+                               save_overlay_checkpoint)
+from models.default import default_checkpoint_path, default_record_path
+from models.train import (DEFAULT_BASE, TrainConfig, actor_loss, scene_features, slim, train, trainable_keys)
+from scenes.io import load_scene, scene_paths
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT / "scenes" / "fixtures"
+
+
+@pytest.fixture(scope="module")
+def base():
+    torch.set_num_threads(1)
+    return random_init_model("tiny", 0)
+
+
+@pytest.fixture(scope="module")
+def overlay(base, tmp_path_factory):
+    """The base with its trainable tensors shifted, saved as an overlay."""
+    model = random_init_model("tiny", 0)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.startswith(("heads.", "scorer.traj_mlp.", "scorer.heads.")):
+                p.add_(0.25)
+    path = save_overlay_checkpoint(model, DEFAULT_BASE, trainable_keys(model),
+                                   tmp_path_factory.mktemp("overlay") / "o.safetensors")
+    return model, path
+
+
+def _rewrite(src, dst, edit_tensors=None, edit_metadata=None):
+    tensors = load_file(str(src))
+    metadata = dict(read_header_metadata(src)[2])
+    if edit_tensors:
+        edit_tensors(tensors)
+    if edit_metadata:
+        edit_metadata(metadata)
+    save_file(tensors, str(dst), metadata=metadata)
+    return dst
+
+
+def test_random_init_is_the_export_construction(base):
+    from export.reference import load_model
+    exported, source = load_model(DEFAULT_BASE)
+    assert source == DEFAULT_BASE
+    ref, got = exported.state_dict(), base.state_dict()
+    assert list(ref) == list(got) and all(torch.equal(ref[k], got[k]) for k in ref)
+
+
+def test_overlay_round_trip_holds_only_trained_tensors(overlay, base):
+    model, path = overlay
+    cfg, table, metadata = read_header_metadata(path)
+    assert metadata["base"] == DEFAULT_BASE and len(metadata["base_sha256"]) == 64
+    assert set(table) == set(trainable_keys(model))
+    assert not any(k.startswith(("backbone.", "image_encoder.", "text_encoder.", "scorer.encoder.")) for k in table)
+    loaded = load_checkpoint(path)
+    assert not loaded.training
+    ref, got, b = model.state_dict(), loaded.state_dict(), base.state_dict()
+    assert list(ref) == list(got) and all(torch.equal(ref[k], got[k]) for k in ref)
+    assert not torch.equal(got["heads.3.proj.weight"], b["heads.3.proj.weight"])
+
+
+def test_overlay_refuses_other_base_foreign_keys_and_bad_tensors(overlay, tmp_path):
+    _, path = overlay
+    key = "heads.1.proj.weight"
+
+    def other_hash(m):
+        m["base_sha256"] = "0" * 64
+
+    def other_seed(m):
+        m["base"] = "random-init:tiny:1"
+
+    def bad_spec(m):
+        m["base"] = "random-init:tiny:x"
+
+    def foreign(t):
+        t["heads.6.proj.weight"] = torch.zeros(2, 2)
+
+    def reshape(t):
+        t[key] = t[key][:, :-1].contiguous()
+
+    def half(t):
+        t[key] = t[key].half()
+
+    cases = [(dict(edit_metadata=other_hash), "rebuilt base random-init:tiny:0 has sha256"),
+             (dict(edit_metadata=other_seed), "rebuilt base random-init:tiny:1 has sha256"),
+             (dict(edit_metadata=bad_spec), "expected random-init:PRESET:SEED"),
+             (dict(edit_tensors=foreign), "unexpected tensor.*heads.6.proj.weight"),
+             (dict(edit_tensors=reshape), "heads.1.proj.weight' has shape"),
+             (dict(edit_tensors=half), "dtype F16, expected F32")]
+    for i, (edit, message) in enumerate(cases):
+        bad = _rewrite(path, tmp_path / f"bad{i}.safetensors", **edit)
+        with pytest.raises(CheckpointError, match=message) as info:
+            load_checkpoint(bad)
+        assert str(bad) in str(info.value)
+
+
+def test_save_overlay_refuses_a_model_that_left_its_base(base, tmp_path):
+    model = random_init_model("tiny", 0)
+    with torch.no_grad():
+        next(model.backbone.parameters()).add_(1.0)
+    with pytest.raises(ValueError, match="differ from the base"):
+        save_overlay_checkpoint(model, DEFAULT_BASE, trainable_keys(model), tmp_path / "x.safetensors")
+    with pytest.raises(ValueError, match="not in the model"):
+        save_overlay_checkpoint(base, DEFAULT_BASE, ["heads.9.proj.weight"], tmp_path / "y.safetensors")
+
+
+def test_a_few_training_steps_reduce_the_losses_and_touch_only_trainable_tensors():
+    torch.set_num_threads(1)
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:4]]
+    model = random_init_model("tiny", 0)
+    before_state = {k: v.clone() for k, v in model.state_dict().items()}
+    feats = scene_features(model, scenes)
+    assert feats.exit_hidden.shape[:2] == (4, len(model.cfg.exits))
+    idx = torch.arange(4).repeat(4)
+
+    def fixed_loss():
+        with torch.no_grad():
+            return float(actor_loss(model, feats, idx, torch.Generator().manual_seed(123)).sum())
+
+    before = fixed_loss()
+    log = train(model, feats, scenes, TrainConfig(steps=15, batch=8, lr=2e-3, head_sample_points=1,
+                                                   head_sample_scenes=2, final_scorer_steps=5))
+    after = fixed_loss()
+    assert after < 0.8 * before, (before, after)
+    assert log[-1].scorer_loss < log[0].scorer_loss
+    state = model.state_dict()
+    trained = set(trainable_keys(model))
+    changed = {k for k in state if not torch.equal(state[k], before_state[k])}
+    assert changed and changed <= trained
+    assert any(k.startswith("scorer.heads.") for k in changed) and any(k.startswith("heads.5.") for k in changed)
+
+
+def test_committed_default_checkpoint_loads_and_is_small():
+    path = default_checkpoint_path()
+    assert path.is_file(), f"{path} is missing"
+    assert path.stat().st_size < 8 * 10**6
+    _, table, metadata = read_header_metadata(path)
+    assert metadata["base"] == DEFAULT_BASE
+    model = load_checkpoint(path)
+    assert model.cfg.name == "tiny" and set(table) <= set(model.state_dict())
+    record = json.loads(default_record_path().read_text(encoding="utf-8"))
+    assert record["base"] == DEFAULT_BASE and record["checkpoint_bytes"] == path.stat().st_size
+    assert set(record["val_metrics"]["per_exit"]) == {f"exit {l}" for l in model.cfg.exits}
+
+
+def test_cli_refuses_bad_input_before_training(tmp_path):
+    cmd = [sys.executable, "-m", "awam", "train", "--scenes", str(FIXTURES), "--val", str(FIXTURES)]
+    bad_out = subprocess.run(cmd + ["--out", str(tmp_path / "model.pt")], capture_output=True, text=True, cwd=ROOT)
+    assert bad_out.returncode == 2 and ".safetensors" in bad_out.stderr
+    bad_steps = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--steps", "0"],
+                               capture_output=True, text=True, cwd=ROOT)
+    assert bad_steps.returncode == 2 and "--steps must be >= 1" in bad_steps.stderr
+    assert not (tmp_path / "m.safetensors").exists()
