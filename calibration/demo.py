@@ -1,0 +1,189 @@
+"""`awam demo`: the main job, end to end on the embedded default model and the committed fixture scenes.
+
+export -> verify (PyTorch vs onnxruntime, then fixtures with the runtime alone) -> trace every exit on the
+scenes -> calibrate eta for a latency budget -> plan every scene with the chosen eta, checking each plan
+against the offline replay. Writes into OUT: the bundle, traces.jsonl, calibration.json, frontier.png,
+exit_histogram.png and plans.png (camera + bird's-eye view with every attempted exit's trajectory,
+coloured by its true score). The default budget is the mean latency of the fixed-B15 policy measured in
+this run, so the demo asks the same question on any machine.
+
+Each step runs the same code as its own subcommand (`awam export`, `verify`, `trace`, `calibrate`), in
+this process.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE_SCENES = REPO / "scenes" / "fixtures"
+RANDOM_INIT_MODEL = "random-init:tiny:0"
+PICTURE_SCENES = 4
+
+
+def default_model() -> tuple[str, bool]:
+    """(checkpoint argument, trained?) — the committed default checkpoint when this checkout has one."""
+    try:
+        from models.default import default_checkpoint_path
+    except ImportError:
+        return RANDOM_INIT_MODEL, False
+    path = default_checkpoint_path()
+    return (str(path), True) if path.is_file() else (RANDOM_INIT_MODEL, False)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="awam_demo", help="output directory (default: ./awam_demo)")
+    parser.add_argument("--model", default=None,
+                        help="checkpoint or random-init:PRESET:SEED (default: the committed default model)")
+    parser.add_argument("--scenes", default=str(FIXTURE_SCENES), help="scene directory (default: the fixtures)")
+    parser.add_argument("--budget-ms", type=float, default=None,
+                        help="latency budget (default: the fixed-B15 policy's mean latency measured here)")
+    parser.add_argument("--stat", default="mean", choices=("mean", "p50", "p90", "p95", "p99"),
+                        help="latency statistic the budget bounds (default: mean)")
+    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
+    parser.add_argument("--verify-seeds", type=int, default=1, help="fresh frames for PyTorch verify (default: 1)")
+
+
+def _banner(step: str) -> None:
+    print(f"\n=== {step} " + "=" * max(0, 74 - len(step)), flush=True)
+
+
+def _subcommand(module_name: str, argv: list[str]) -> int:
+    import importlib
+
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"awam {module_name}")
+    module.configure(parser)
+    return int(module.run(parser.parse_args(argv)) or 0)
+
+
+def _fixed_b15_mean_ms(traces: Path) -> float:
+    from calibration.calibrate import build_table, load_scored_trace
+
+    table = build_table(load_scored_trace(traces))
+    policy = next(p for p in table.fixed if p.exit == table.by_block)
+    return policy.stat_ms("mean")
+
+
+def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int):
+    """Plan every scene with the bundle's (calibrated) eta; compare with the offline replay, scene by scene."""
+    import numpy as np
+
+    from calibration.calibrate import load_scored_trace
+    from calibration.replay import replay_indices
+    from runtime.bundle import load_bundle
+    from runtime.planner import Runtime
+    from scenes.evaluator import evaluate
+    from scenes.io import load_scene, scene_paths
+
+    bundle_obj = load_bundle(bundle)
+    runtime = Runtime(bundle_obj, intra_op_threads=threads)
+    runtime.warm_up()
+    eta = float(bundle_obj.eta)
+    scored = load_scored_trace(traces)
+    index = {sid: i for i, sid in enumerate(scored.trace.scene_ids)}
+    stop, selected = replay_indices(scored.trace.q, eta)
+    rows, mismatches = [], 0
+    for path in scene_paths(scenes_dir):
+        scene = load_scene(path)
+        i = index[scene.scene_id]  # every scene was traced in step 3
+        result = runtime.plan(scene.camera, scene.ego_history, scene.command, seed=int(scored.trace.seeds[i]),
+                              mode="adaptive", eta=eta)
+        score = float(evaluate(scene, result.trajectory[None])["score"][0])
+        agrees = scored.trace.exits[stop[i]] == result.exit_block \
+            and scored.trace.exits[selected[i]] == result.selected_exit \
+            and np.array_equal(scored.trace.trajectories[i, selected[i]], result.trajectory)
+        mismatches += not agrees
+        rows.append((scene, result, score, agrees))
+    print(f"eta = {eta:g}   ({len(rows)} scenes, {threads} threads)")
+    print(f"  {'scene':<22} {'scenario':<14} {'stop':>4} {'sel':>4} {'Q':>7} {'PDMS':>6} {'ms':>7}  replay")
+    for scene, r, score, agrees in rows:
+        print(f"  {scene.scene_id:<22} {scene.scenario:<14} {r.exit_block:>4} {r.selected_exit:>4} {r.q:>7.2f} "
+              f"{100 * score:>6.1f} {r.total_ms:>7.1f}  {'same' if agrees else 'DIFFERENT'}")
+    total = np.array([r.total_ms for _, r, _, _ in rows])
+    print(f"mean PDMS {100 * np.mean([s for _, _, s, _ in rows]):.2f}, latency mean {total.mean():.1f} ms / "
+          f"p95 {np.percentile(total, 95):.1f} ms; runtime equals the offline replay on "
+          f"{len(rows) - mismatches}/{len(rows)} scenes")
+    return rows, mismatches
+
+
+def _plans_picture(rows, out_png: Path) -> None:
+    """Tile `scenes.bev.draw_scene` pictures of the first scenes: every attempted exit's trajectory,
+    coloured by its true score, labelled with exit and Q (the returned one starred)."""
+    import cv2
+    import numpy as np
+
+    from scenes.bev import draw_scene
+    from scenes.evaluator import evaluate
+
+    tiles = []
+    for k, (scene, result, _, _) in enumerate(rows[:PICTURE_SCENES]):
+        trajs = np.stack([a.trajectory for a in result.attempts])
+        scores = evaluate(scene, trajs)["score"]
+        labels = [f"exit {a.exit} Q={a.q:.1f}" + (" *" if a.exit == result.selected_exit else "") for a in result.attempts]
+        tile = out_png.with_name(f".plan_tile_{k}.png")
+        draw_scene(scene, str(tile), trajectories=trajs, scores=scores, labels=labels)
+        tiles.append(cv2.imread(str(tile)))
+        tile.unlink()
+    if tiles:
+        width = max(t.shape[1] for t in tiles)
+        tiles = [cv2.copyMakeBorder(t, 0, 0, 0, width - t.shape[1], cv2.BORDER_CONSTANT, value=(255, 255, 255))
+                 for t in tiles]
+        cv2.imwrite(str(out_png), np.concatenate(tiles, axis=0))
+
+
+def run(args) -> int:
+    t0 = time.monotonic()
+    out = Path(args.out)
+    scenes_dir = Path(args.scenes)
+    if not scenes_dir.is_dir():
+        print(f"awam demo: scene directory {scenes_dir} does not exist", file=sys.stderr)
+        return 2
+    if out.exists() and not out.is_dir():
+        print(f"awam demo: {out} exists and is not a directory", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    bundle, traces = out / "bundle", out / "traces.jsonl"
+    model, trained = (args.model, not args.model.startswith("random-init:")) if args.model else default_model()
+    if not trained:
+        print("NOTE: no trained default model in this checkout: the demo runs on a seeded RANDOM-INIT tiny model "
+              f"({model}).\n      Its trajectories and Q values are meaningless; the pipeline, the parity checks "
+              "and the timings are real.")
+    print(f"model: {model}\nscenes: {scenes_dir}\nout: {out}")
+
+    _banner("1/5 export")
+    export_src = ["--config", model.split(":")[1], "--random-init", "--seed", model.split(":")[2]] \
+        if model.startswith("random-init:") else ["--checkpoint", model]
+    if _subcommand("export.cli", [*export_src, "--out", str(bundle)]):
+        return 1
+    _banner("2/5 verify: PyTorch vs onnxruntime, then the fixtures with the runtime alone")
+    if _subcommand("export.verify_cli", [str(bundle), "--checkpoint", model, "--seeds", str(args.verify_seeds)]):
+        return 1
+    if _subcommand("export.verify_cli", [str(bundle)]):
+        return 1
+    _banner("3/5 trace every exit on the scenes")
+    if traces.exists():
+        traces.unlink()  # a fresh bundle: old traces belong to another export
+    if _subcommand("calibration.trace_cli", [str(bundle), "--scenes", str(scenes_dir), "--out", str(traces),
+                                             "--threads", str(args.threads)]):
+        return 1
+    _banner("4/5 calibrate eta")
+    budget = args.budget_ms
+    if budget is None:
+        budget = _fixed_b15_mean_ms(traces)
+        print(f"budget: {budget:.2f} ms = the fixed-B15 policy's mean latency in this run (--budget-ms to change)")
+    rc = _subcommand("calibration.cli", [str(bundle), "--traces", str(traces), "--budget-ms", f"{budget:.6f}",
+                                         "--stat", args.stat, "--plots", str(out), "--write-profile",
+                                         "--json", str(out / "calibration.json")])
+    if rc:
+        print("awam demo: calibration found no eta within the budget; planning with the exported default eta",
+              file=sys.stderr)
+    _banner("5/5 plan the scenes with the chosen eta")
+    rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads)
+    _plans_picture(rows, out / "plans.png")
+    print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
+    print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))
+    return 0 if mismatches == 0 else 1
