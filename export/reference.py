@@ -193,7 +193,7 @@ def plan_cases(exits, manifest_eta: float, etas=DEFAULT_ETAS) -> list[PlanCase]:
             + [PlanCase("full"), PlanCase("trace")])
 
 
-def stopping_eta(trace_qs, margin: float = 0.5) -> float | None:
+def stopping_eta(trace_qs, margin: float = 0.01) -> float | None:
     """An eta at which adaptive mode stops strictly between the first and the last exit, for a frame whose
     trace gave `trace_qs` (Q per exit, in exit order): the midpoint of the largest rise of the best-so-far Q
     after the first exit, if that rise exceeds 2 * margin points (so no Q lies within margin of eta);

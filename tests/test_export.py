@@ -212,7 +212,7 @@ def test_verify_with_the_model_passes_every_graph_and_every_mode(verify_report, 
 
 
 def test_verify_detects_a_different_model(bundle, manifest):
-    """Same config, other weights: the per-graph comparison must fail (verify can fail)."""
+    """Same config, other weights: the per-graph comparison fails for every graph that has weights."""
     from export.graphs import build_graphs
     from export.reference import load_model
     from export.verify import _fixture_graph_cases, compare_graphs
@@ -222,7 +222,42 @@ def test_verify_detects_a_different_model(bundle, manifest):
     loaded = load_bundle(bundle)
     rows = compare_graphs(loaded, build_graphs(other), [_fixture_graph_cases(loaded)])
     bad = {r["graph"] for r in rows if not r["ok"]}
-    assert {"text_encoder", "image_encoder", "scorer_image", "segment_0_5"} <= bad
+    assert {"text_encoder", "image_encoder", "scorer_image", "segment_0_5", "head_5"} <= bad
+    assert all("beyond atol" in r["problem"] for r in rows if not r["ok"])
+
+
+def _result(exits_q, selected, trajectory_shift_m=0.0):
+    from models.planner import Attempt, PlanResult
+
+    attempts = [Attempt(e, np.full((8, 3), e + trajectory_shift_m, np.float32), np.zeros(6, np.float32), q)
+                for e, q in exits_q]
+    best = next(a for a in attempts if a.exit == selected)
+    return PlanResult(trajectory=best.trajectory, exit_block=attempts[-1].exit, selected_exit=selected,
+                      attempts=attempts)
+
+
+def test_compare_plan_tolerances_and_routing_rule():
+    from export.reference import PlanCase
+    from export.verify import compare_plan
+
+    trace = PlanCase("trace")
+    ref = _result([(5, 40.0), (9, 60.0), (15, 50.0)], 9)
+    assert compare_plan(ref, _result([(5, 40.0), (9, 60.0), (15, 50.0)], 9, 0.005), trace, 0.01, 0.05)["ok"]
+    row = compare_plan(ref, _result([(5, 40.0), (9, 60.0), (15, 50.0)], 9, 0.02), trace, 0.01, 0.05)
+    assert not row["ok"] and row["trajectory_max_m"] > 0.01
+    row = compare_plan(ref, _result([(5, 40.0), (9, 60.1), (15, 50.0)], 9), trace, 0.01, 0.05)
+    assert not row["ok"] and abs(row["q_max_diff"] - 0.1) < 1e-9
+    # another exit selected: an error unless the two best Q are within the Q tolerance
+    row = compare_plan(ref, _result([(5, 40.0), (9, 60.0), (15, 61.0)], 15), trace, 0.01, 2.0)
+    assert not row["routing_agrees"] and not row["routing_forgiven"] and not row["ok"]
+    tie = _result([(5, 40.0), (9, 60.0), (15, 59.98)], 9)
+    row = compare_plan(tie, _result([(5, 40.0), (9, 60.0), (15, 60.01)], 15), trace, 0.01, 0.05)
+    assert row["routing_forgiven"] and row["ok"]
+    # an adaptive stop that flips because Q sits within the tolerance of eta is forgiven too
+    stop = PlanCase("adaptive", eta=60.02)
+    row = compare_plan(_result([(5, 40.0), (9, 60.0), (15, 50.0)], 9),
+                       _result([(5, 40.0), (9, 60.03)], 9), stop, 0.01, 0.05)
+    assert row["routing_forgiven"] and row["ok"]
 
 
 def test_verify_without_checkpoint_uses_no_torch(bundle):
@@ -261,3 +296,15 @@ def test_export_refuses_a_non_bundle_directory_and_bad_arguments(tmp_path):
     assert result.returncode == 2 and "missing.safetensors" in result.stderr
     result = _awam("verify", str(tmp_path / "nothing"), "--checkpoint", "random-init:tiny:x", check=False)
     assert result.returncode == 2 and "random-init:PRESET:SEED" in result.stderr
+
+
+def test_stopping_eta_stops_strictly_inside_and_away_from_every_q():
+    from export.reference import stopping_eta
+    from models.planner import select_adaptive
+
+    for qs in ([10.0, 20.0, 30.0, 40.0], [5.635, 5.640, 5.737, 5.750, 5.634, 5.660], [1.0, 9.0, 2.0, 3.0, 50.0]):
+        eta = stopping_eta(qs)
+        stop, _ = select_adaptive(qs, eta)
+        assert 0 < stop < len(qs) - 1, (qs, eta, stop)
+        assert min(abs(q - eta) for q in qs[:stop + 1]) >= 0.01
+    assert stopping_eta([9.0, 5.0, 4.0]) is None  # the first exit is the best: no mid-way stop exists
