@@ -19,7 +19,6 @@ import numpy as np
 import torch
 
 from models.awam import AdaptiveWAM
-from models.config import preset
 from runtime.noise import draw_plan_noise
 from runtime.preprocess import preprocess
 from runtime.text import build_caption, tokenize
@@ -42,20 +41,14 @@ def load_model(source: str) -> tuple[AdaptiveWAM, str]:
 
     The source string is 'checkpoint <sha256 of the file>' or the random-init spec itself.
     """
+    from models.checkpoint import CheckpointError, load_checkpoint, parse_random_init, random_init_model
+
     if source.startswith(RANDOM_INIT_PREFIX):
-        parts = source[len(RANDOM_INIT_PREFIX):].split(":")
-        if len(parts) != 2 or not parts[1].isdigit():
-            raise ModelSourceError(f"{source!r}: expected random-init:PRESET:SEED, e.g. random-init:tiny:0")
         try:
-            cfg = preset(parts[0])
+            name, seed = parse_random_init(source)
         except ValueError as exc:
-            raise ModelSourceError(f"{source!r}: {exc}") from None
-        seed = int(parts[1])
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            model = AdaptiveWAM(cfg)
-        return model.eval(), random_init_spec(parts[0], seed)
-    from models.checkpoint import CheckpointError, load_checkpoint
+            raise ModelSourceError(str(exc)) from None
+        return random_init_model(name, seed), random_init_spec(name, seed)
 
     path = Path(source)
     if not path.is_file():

@@ -308,3 +308,19 @@ def test_stopping_eta_stops_strictly_inside_and_away_from_every_q():
         assert 0 < stop < len(qs) - 1, (qs, eta, stop)
         assert min(abs(q - eta) for q in qs[:stop + 1]) >= 0.01
     assert stopping_eta([9.0, 5.0, 4.0]) is None  # the first exit is the best: no mid-way stop exists
+
+
+def test_model_sources_checkpoint_and_random_init_agree(tmp_path, model):
+    import torch
+
+    from export.reference import ModelSourceError, load_model
+    from models.checkpoint import save_checkpoint
+
+    path = save_checkpoint(model, tmp_path / "m.safetensors")
+    loaded, source = load_model(str(path))
+    assert source.startswith("checkpoint ") and len(source.split()[1]) == 64
+    ours = loaded.state_dict()
+    assert all(torch.equal(v, ours[k]) for k, v in model.state_dict().items())
+    for bad in ("random-init:tiny", "random-init:nosuch:0", str(tmp_path / "absent.safetensors")):
+        with pytest.raises(ModelSourceError):
+            load_model(bad)
