@@ -146,7 +146,7 @@ def test_a_few_training_steps_reduce_the_losses_and_touch_only_trainable_tensors
 def test_committed_default_checkpoint_loads_and_is_small():
     path = default_checkpoint_path()
     assert path.is_file(), f"{path} is missing"
-    assert path.stat().st_size < 8 * 10**6
+    assert path.stat().st_size < 8 * 2**20  # the repo hook warns over 8 MB
     _, table, metadata = read_header_metadata(path)
     assert metadata["base"] == DEFAULT_BASE
     model = load_checkpoint(path)
