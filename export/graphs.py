@@ -19,17 +19,7 @@ import torch.nn as nn
 
 from models.awam import AdaptiveWAM
 from models.config import AWAMConfig
-
-GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "text_encoder": (("token_ids",), ("text_context",)),
-    "image_encoder": (("image",), ("latent",)),
-    "prologue": (("latent", "video_noise", "text_context"), ("hidden", "e0", "context")),
-    "segment": (("hidden", "e0", "context"), ("hidden_out",)),
-    "head": (("hidden", "ego_status", "history", "noise_init", "noise_steps"), ("trajectory",)),
-    "scorer_image": (("image",), ("image_feature",)),
-    "scorer_traj": (("image_feature", "trajectories"), ("components",)),
-}
-"""Graph kind -> (input names, output names), in forward order."""
+from runtime.manifest import GRAPH_IO  # graph kind -> (input names, output names): the runtime's contract
 
 DYNAMIC_DIMS: dict[str, dict[str, dict[int, str]]] = {
     "scorer_traj": {"trajectories": {0: "N"}, "components": {0: "N"}}}
