@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -14,7 +15,8 @@ from safetensors.torch import load_file, save_file
 from models.checkpoint import (CheckpointError, load_checkpoint, random_init_model, read_header_metadata,
                                save_overlay_checkpoint)
 from models.default import default_checkpoint_path, default_record_path
-from models.train import (DEFAULT_BASE, TrainConfig, actor_loss, scene_features, slim, train, trainable_keys)
+from models.train import (DEFAULT_BASE, ScorerPool, TrainConfig, actor_loss, evaluate_components, perturbations,
+                          scene_features, scorer_loss, slim, train, trainable_keys)
 from scenes.io import load_scene, scene_paths
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,12 +132,23 @@ def test_a_few_training_steps_reduce_the_losses_and_touch_only_trainable_tensors
         with torch.no_grad():
             return float(actor_loss(model, feats, idx, torch.Generator().manual_seed(123)).sum())
 
-    before = fixed_loss()
-    log = train(model, feats, scenes, TrainConfig(steps=15, batch=8, lr=2e-3, head_sample_points=1,
-                                                   head_sample_scenes=2, final_scorer_steps=5))
-    after = fixed_loss()
+    pool = ScorerPool()  # a fixed held set of evaluator-scored candidates: per-step batch losses are noisy
+    rng = np.random.default_rng(7)
+    for i, scene in enumerate(scenes):
+        candidates = perturbations(scene, rng)
+        pool.add(i, candidates, evaluate_components(scene, candidates)[0])
+    held = pool.tensors()
+
+    def fixed_scorer_loss():
+        with torch.no_grad():
+            return float(scorer_loss(model, feats, held, torch.arange(len(held[0]))))
+
+    before, before_scorer = fixed_loss(), fixed_scorer_loss()
+    train(model, feats, scenes, TrainConfig(steps=15, batch=8, lr=2e-3, head_sample_points=1,
+                                            head_sample_scenes=2, final_scorer_steps=5))
+    after, after_scorer = fixed_loss(), fixed_scorer_loss()
     assert after < 0.8 * before, (before, after)
-    assert log[-1].scorer_loss < log[0].scorer_loss
+    assert after_scorer < before_scorer, (before_scorer, after_scorer)
     state = model.state_dict()
     trained = set(trainable_keys(model))
     changed = {k for k in state if not torch.equal(state[k], before_state[k])}
