@@ -14,7 +14,7 @@ import copy
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
@@ -62,6 +62,14 @@ class GraphSpec:
     outputs: tuple[TensorSpec, ...]
     atol: float | None
     rtol: float | None
+    model_bytes: bytes | None = field(default=None, repr=False, compare=False)
+    """The verified bytes of a graph without external data: sessions are built from these, not re-read
+    from disk, so a file swapped after validation is never run."""
+
+    def session_source(self) -> str | bytes:
+        """What to hand to onnxruntime.InferenceSession: the verified bytes, or the path when the graph has
+        external data (onnxruntime resolves it beside the file; those files were hashed at load)."""
+        return self.model_bytes if self.model_bytes is not None else self.file.path
 
     def input(self, name: str) -> TensorSpec:
         return next(t for t in self.inputs if t.name == name)
@@ -208,7 +216,8 @@ def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int) -> Grap
     _compare_io(rel, "outputs", spec["outputs"], outputs)
     tol = spec.get("tolerance") or {}
     return GraphSpec(name, kind, graph_file, tuple(externals), _tensor_specs(spec["inputs"]),
-                     _tensor_specs(spec["outputs"]), tol.get("atol"), tol.get("rtol"))
+                     _tensor_specs(spec["outputs"]), tol.get("atol"), tol.get("rtol"),
+                     model_bytes=None if externals else raw)
 
 
 def _check_shapes(graphs: dict[str, GraphSpec], exits: tuple[int, ...]) -> None:

@@ -94,7 +94,7 @@ def _check_graphs(bundle, index: dict, providers) -> list[dict]:
                   [t.name for t in spec.outputs if f"out/{t.name}" not in data]
         if missing:
             raise BundleError(f"{rel}: missing recorded tensors {missing} for graph '{name}'")
-        session = ort.InferenceSession(spec.file.path, session_options(None, None, True), providers=list(providers))
+        session = ort.InferenceSession(spec.session_source(), session_options(None, None, True), providers=list(providers))
         outputs = session.run([t.name for t in spec.outputs], feeds)
         atol = spec.atol if spec.atol is not None else 1e-5
         rtol = spec.rtol if spec.rtol is not None else 1e-5

@@ -154,7 +154,7 @@ class StageRunner:
         self.device = device_for(self.providers)
         self.stages = stage_table(bundle)
         options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
-        self.sessions = {name: ort.InferenceSession(spec.file.path, options, providers=list(self.providers))
+        self.sessions = {name: ort.InferenceSession(spec.session_source(), options, providers=list(self.providers))
                          for name, spec in bundle.graphs.items()}
         self.store = ValueStore(self.device)
         for stage in self.stages.values():

@@ -236,3 +236,22 @@ def test_custom_op_domain(bundle):
     onnx.save_model(model, path)
     rehash_graph(bundle, "head_5")
     refused(bundle, "graphs/head_5.onnx", "non-standard operator domains ['com.evil']")
+
+
+def test_sessions_run_the_validated_bytes_not_a_file_swapped_afterwards(bundle):
+    """Time of check vs time of use: a graph replaced on disk after load_bundle is never what runs."""
+    import numpy as np
+
+    from runtime.planner import Runtime
+
+    loaded = load_bundle(bundle)
+    reference = Runtime(loaded).plan(np.zeros((128, 256, 3), np.uint8), np.zeros((4, 7), np.float32),
+                                     np.array([0, 1, 0, 0], np.float32), seed=0, mode="trace")
+    for name, spec in loaded.graphs.items():
+        if not spec.external_data:
+            with open(spec.file.path, "wb") as handle:
+                handle.write(b"not an onnx model any more")
+    again = Runtime(loaded).plan(np.zeros((128, 256, 3), np.uint8), np.zeros((4, 7), np.float32),
+                                 np.array([0, 1, 0, 0], np.float32), seed=0, mode="trace")
+    assert np.array_equal(again.trajectory, reference.trajectory)
+    assert [a.q for a in again.attempts] == [a.q for a in reference.attempts]
