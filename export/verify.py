@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.bundle import load_bundle
-from runtime.fixtures_check import INDEX, _load_npz, _read_index
+from runtime.fixtures_check import INDEX, _load_npz, _read_index, routing_flip_excused
 
 FRESH_SEED_BASE = 1000
 """Fresh verify frames use seeds FRESH_SEED_BASE + i (fixture frames start at 0)."""
@@ -126,20 +126,6 @@ def compare_graphs(bundle, graphs, cases_list, providers=("CPUExecutionProvider"
 # End to end
 # --------------------------------------------------------------------------------------------------------
 
-def _routing_forgiven(reference, eta: float | None, q_tol: float) -> bool:
-    """Is a routing disagreement explained by a tie within q_tol in the PyTorch run?"""
-    qs = sorted((a.q for a in reference.attempts), reverse=True)
-    if len(qs) >= 2 and qs[0] - qs[1] <= q_tol:
-        return True
-    if eta is not None and math.isfinite(eta):
-        best = -math.inf
-        for attempt in reference.attempts:
-            best = max(best, attempt.q)
-            if abs(best - eta) <= q_tol:
-                return True
-    return False
-
-
 def compare_plan(reference, ours, case, traj_tol_m: float, q_tol: float) -> dict:
     """One frame in one mode: models.planner result vs runtime.planner result."""
     ref_att = {a.exit: a for a in reference.attempts}
@@ -150,7 +136,7 @@ def compare_plan(reference, ours, case, traj_tol_m: float, q_tol: float) -> dict
     q_diff = max((abs(our_att[e].q - ref_att[e].q) for e in common), default=0.0)
     routing = (ours.exit_block == reference.exit_block and ours.selected_exit == reference.selected_exit
                and list(our_att) == list(ref_att))
-    forgiven = not routing and _routing_forgiven(reference, case.eta if case.mode == "adaptive" else None, q_tol)
+    forgiven = not routing and routing_flip_excused([a.q for a in reference.attempts], case.eta if case.mode == "adaptive" else None, q_tol)
     if routing:
         returned = np.linalg.norm(np.asarray(ours.trajectory, np.float64)[:, :2]
                                   - np.asarray(reference.trajectory, np.float64)[:, :2], axis=1)

@@ -105,11 +105,24 @@ def _check_graphs(bundle, index: dict, providers) -> list[dict]:
     return rows
 
 
-def _top_two_gap(qs: np.ndarray) -> float:
-    if qs.size < 2:
-        return math.inf
-    ordered = np.sort(qs)[::-1]
-    return float(ordered[0] - ordered[1])
+def routing_flip_excused(reference_qs, eta: float | None, q_tol: float) -> bool:
+    """Is a routing disagreement explained by the reference run's Q values (points, exits in order)?
+
+    Yes when its two best Q are within q_tol of each other (a tie either side may win), or, in adaptive
+    mode (eta finite), when its best-so-far Q comes within q_tol of eta at some exit (the stop decision
+    may flip). The one rule for `awam verify` with and without a checkpoint.
+    """
+    qs = [float(q) for q in reference_qs]
+    ordered = sorted(qs, reverse=True)
+    if len(ordered) >= 2 and ordered[0] - ordered[1] <= q_tol:
+        return True
+    if eta is not None and math.isfinite(eta):
+        best = -math.inf
+        for q in qs:
+            best = max(best, q)
+            if abs(best - eta) <= q_tol:
+                return True
+    return False
 
 
 def _check_plans(bundle, index: dict, tolerances: dict, providers, threads) -> list[dict]:
@@ -137,8 +150,8 @@ def _check_plans(bundle, index: dict, tolerances: dict, providers, threads) -> l
         same_exit = result.exit_block == int(data["exit_block"])
         same_selected = result.selected_exit == int(data["selected_exit"])
         routing_ok = same_exit and same_selected and set(ref_q) == set(ours_q)
-        excused = not routing_ok and _top_two_gap(np.asarray(data["attempt_q"], dtype=np.float64)) \
-            <= tolerances["q_points"]
+        eta = case.get("eta") if case["mode"] == "adaptive" else None
+        excused = not routing_ok and routing_flip_excused(data["attempt_q"], eta, tolerances["q_points"])
         # an excused routing flip returns another exit's trajectory: compare only the values that must match
         traj_ok = bool(disp.max() <= tolerances["trajectory_m"]) or excused
         row = {"case": case.get("name", f"plan[{i}]"), "mode": case["mode"], "eta": case.get("eta"),
