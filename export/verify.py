@@ -277,6 +277,7 @@ def format_report(report: dict) -> str:
         lines.append(f"  {r['graph']:<16} {r['output']:<14} {r['cases']:>2} {r['max_abs']:9.2e} {r['max_rel']:9.2e} "
                      f"{r['mean_abs']:9.2e} {r['p99_abs']:9.2e} {r['cosine']:10.7f} {r['min_atol']:9.2e} "
                      f"{r['atol']:8.1e}  {'yes' if r['ok'] else 'NO ' + r.get('problem', '')}")
+    lines.append("  (min_atol: the smallest atol that would pass at the graph's rtol, |d| <= atol + rtol*|ref|)")
     groups: dict[str, list[dict]] = {}
     for r in report["plans"]:
         groups.setdefault(r["case"], []).append(r)
