@@ -21,3 +21,15 @@ def tiny_bundle(tmp_path_factory) -> Path:
                            "--out", str(out), "--fixtures", "1"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return out
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """One torch intra-op thread for a module: on a shared 2-core machine OpenMP spinning makes two threads
+    up to 10x slower. Use with `pytestmark = pytest.mark.usefixtures("torch_one_thread")`."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

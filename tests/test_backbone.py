@@ -18,13 +18,7 @@ from models.timestep import flow_unipc_timesteps, sinusoidal_embedding, sinusoid
 REFERENCE = reference_table("wan22_ti2v5b_dit_state_dict.tsv")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine OpenMP spinning makes 2 threads 10x slower."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")
