@@ -3,11 +3,16 @@
 Each subcommand module exposes `configure(parser)` and `run(args) -> int`. Modules are imported only
 when their subcommand runs, and none imports torch at module level, so the runtime-side commands
 (plan, verify without a checkpoint, trace, calibrate) work on a machine without torch.
+
+Errors: a subcommand reports the refusals it knows (bad bundle, bad scene, bad option) itself, one line on
+stderr and exit code 2. Anything else that escapes is caught here once: one line naming the subcommand
+and the exception, exit code 2; `awam --debug SUBCOMMAND ...` (or AWAM_DEBUG=1) shows the traceback.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help)
@@ -22,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("models.train_cli", "train the default model on generated scenes"),
     "demo": ("calibration.demo", "the main job: export, verify, trace, calibrate, plan the fixture scenes"),
     "inspect": ("models.inspect_cli", "parameter counts and state-dict tables of a preset or checkpoint"),
+    "keygen": ("runtime.keygen_cli", "write a new Ed25519 key pair for signing bundles"),
+    "sign": ("runtime.sign_cli", "validate a bundle and write its detached signature"),
 }
 
 
@@ -37,8 +44,30 @@ def _top_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{type(exc).__name__}: {text[:400]}" + ("..." if len(text) > 400 else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("AWAM_DEBUG", "") not in ("", "0")
+    if argv and argv[0] == "--debug":
+        debug, argv = True, argv[1:]
+    try:
+        return _dispatch(argv)
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001 - the one top-level handler: one line, exit 2
+        if debug:
+            raise
+        name = argv[0] if argv else ""
+        print(f"awam {name}: error: {_one_line(exc)} (run 'awam --debug {name} ...' for the traceback)",
+              file=sys.stderr)
+        return 2
+
+
+def _dispatch(argv: list[str]) -> int:
     top = _top_parser()
     if not argv or argv[0] in ("-h", "--help"):
         top.print_help()

@@ -33,6 +33,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", action="store_true",
                         help="measure the per-stage latency profile and store it in the bundle instead")
     parser.add_argument("--scenes", default=None, help="scenes for --profile (default: the committed fixtures)")
+    parser.add_argument("--key", metavar="PRIVATE", help="--profile: re-sign the edited manifest with this key")
+    from runtime.trust_cli import add_trust_arguments
+
+    add_trust_arguments(parser)
 
 
 def _stats(samples_ms) -> dict:
@@ -93,7 +97,9 @@ def _bench(args) -> int:
         raise ValueError(f"--modes must be a subset of {','.join(MODES)}, got {args.modes!r}")
     if args.frames < 1 or args.warmup < 0:
         raise ValueError("--frames must be >= 1 and --warmup >= 0")
-    bundle = load_bundle(args.bundle)
+    from runtime.trust_cli import trust_kwargs
+
+    bundle = load_bundle(args.bundle, **trust_kwargs(args, "awam bench"))
     torch.set_num_threads(args.threads)
     model, _ = load_model(_model_source(bundle, args.checkpoint))
     runtime = Runtime(bundle, intra_op_threads=args.threads)
@@ -125,6 +131,7 @@ def _bench(args) -> int:
 
 
 def _profile(args) -> int:
+    from runtime.trust_cli import trust_kwargs
     from calibration.latency import profile_from_trace, write_latency_profile
     from calibration.trace_cli import run_trace
     from calibration.traces import load_trace
@@ -132,9 +139,11 @@ def _profile(args) -> int:
     scenes = Path(args.scenes) if args.scenes else Path(__file__).resolve().parents[1] / "scenes" / "fixtures"
     with tempfile.TemporaryDirectory() as tmp:
         trace_path = Path(tmp) / "profile.jsonl"
-        run_trace(args.bundle, scenes, trace_path, threads=args.threads, evaluate=False)
+        run_trace(args.bundle, scenes, trace_path, threads=args.threads, evaluate=False,
+                  trust=trust_kwargs(args, "awam bench"))
         profile = profile_from_trace(load_trace(trace_path))
-    digest = write_latency_profile(args.bundle, profile)
+    digest = write_latency_profile(args.bundle, profile, signing_key=args.key, trusted_keys=list(args.trusted_key),
+                                   allow_unsigned=args.allow_unsigned)
     print(f"latency profile over {profile['source']['scene_count']} scenes ({args.threads} threads), "
           f"stored at {profile['stages_ms_stat']}:")
     for name, s in profile["stages"].items():

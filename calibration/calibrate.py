@@ -160,10 +160,11 @@ def check_trace_matches_bundle(bundle_dir, trace: Trace) -> None:
         raise ValueError(f"{trace.path}: exits {trace.exits} differ from the bundle's {manifest['exits']}")
 
 
-def write_eta(bundle_dir, choice: Choice, scored: ScoredTrace) -> str:
-    """Write eta with provenance into the manifest and re-sign; returns the new manifest_sha256."""
+def write_eta(bundle_dir, choice: Choice, scored: ScoredTrace, **signing) -> str:
+    """Write eta with provenance into the manifest and re-hash; returns the new manifest_sha256.
+    `signing`: signing_key / trusted_keys / allow_unsigned of calibration.manifest_edit.update_manifest."""
     check_trace_matches_bundle(bundle_dir, scored.trace)
-    return update_manifest(bundle_dir, eta=eta_record(choice, scored))
+    return update_manifest(bundle_dir, eta=eta_record(choice, scored), **signing)
 
 
 # --- deadline mode --------------------------------------------------------------------------------------

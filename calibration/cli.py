@@ -42,6 +42,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", help="directory for frontier.png and exit_histogram.png")
     parser.add_argument("--write-profile", action="store_true", help="store the traces' latency profile in the bundle")
     parser.add_argument("--dry-run", action="store_true", help="choose and print, but do not write the bundle")
+    sig = parser.add_argument_group("signature (docs/bundle.md, Calibration and signatures)")
+    sig.add_argument("--key", metavar="PRIVATE", help="re-sign the edited manifest with this Ed25519 private key")
+    sig.add_argument("--trusted-key", action="append", default=[], metavar="PUB",
+                     help="keys the bundle's current signature may be by (besides --key's own)")
+    sig.add_argument("--allow-unsigned", action="store_true",
+                     help="edit a signed bundle without a key: its signature is dropped")
 
 
 def _grid(text: str):
@@ -142,11 +148,13 @@ def run(args) -> int:
         print("dry run: bundle not changed")
         return 0
     try:
+        signing = {"signing_key": args.key, "trusted_keys": args.trusted_key, "allow_unsigned": args.allow_unsigned}
         if args.write_profile:
-            write_latency_profile(args.bundle, profile)
-        digest = write_eta(args.bundle, choice, scored)
+            write_latency_profile(args.bundle, profile, **signing)
+        digest = write_eta(args.bundle, choice, scored, **signing)
     except (ValueError, ManifestError, OSError) as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote eta into {Path(args.bundle) / 'manifest.json'} (manifest_sha256 {digest[:16]}...)")
+    print(f"wrote eta into {Path(args.bundle) / 'manifest.json'} (manifest_sha256 {digest[:16]}...)"
+          + (", re-signed" if args.key else "; the bundle is UNSIGNED (no --key)"))
     return 0

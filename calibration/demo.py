@@ -8,7 +8,9 @@ coloured by its true score). The default budget is the mean latency of the fixed
 this run, so the demo asks the same question on any machine.
 
 Each step runs the same code as its own subcommand (`awam export`, `verify`, `trace`, `calibrate`), in
-this process.
+this process. Signatures: the demo makes a throwaway key pair OUT/keys/demo.key, demo.pub (kept for a
+rerun), exports a signed bundle, trusts only demo.pub in every later step and re-signs the calibrated
+manifest with demo.key, as a vehicle owner would with a real key.
 """
 from __future__ import annotations
 
@@ -47,6 +49,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verify-seeds", type=int, default=1, help="fresh frames for PyTorch verify (default: 1)")
 
 
+def demo_keys(out: Path) -> tuple[Path, Path]:
+    """(private, public) key paths of the demo's throwaway key pair under OUT/keys, made on first use."""
+    from runtime.signing import generate_key_pair
+
+    private, public = out / "keys" / "demo.key", out / "keys" / "demo.pub"
+    if not (private.is_file() and public.is_file()):
+        for path in (private, public):
+            path.unlink(missing_ok=True)
+        generate_key_pair(private, public)
+    return private, public
+
+
 def _banner(step: str) -> None:
     print(f"\n=== {step} " + "=" * max(0, 74 - len(step)), flush=True)
 
@@ -68,7 +82,7 @@ def _fixed_b15_mean_ms(traces: Path) -> float:
     return policy.stat_ms("mean")
 
 
-def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int):
+def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int, trusted_key: Path):
     """Plan every scene with the bundle's (calibrated) eta; compare with the offline replay, scene by scene."""
     import numpy as np
 
@@ -79,7 +93,7 @@ def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int):
     from scenes.evaluator import evaluate
     from scenes.io import load_scene, scene_paths
 
-    bundle_obj = load_bundle(bundle)
+    bundle_obj = load_bundle(bundle, trusted_keys=[trusted_key])
     runtime = Runtime(bundle_obj, intra_op_threads=threads)
     runtime.warm_up()
     eta = float(bundle_obj.eta)
@@ -147,6 +161,8 @@ def run(args) -> int:
         return 2
     out.mkdir(parents=True, exist_ok=True)
     bundle, traces = out / "bundle", out / "traces.jsonl"
+    key, pub = demo_keys(out)
+    trust = ["--trusted-key", str(pub)]
     model, trained = (args.model, not args.model.startswith("random-init:")) if args.model else default_model()
     if not trained:
         print("NOTE: no trained default model in this checkout: the demo runs on a seeded RANDOM-INIT tiny model "
@@ -157,18 +173,20 @@ def run(args) -> int:
     _banner("1/5 export")
     export_src = ["--config", model.split(":")[1], "--random-init", "--seed", model.split(":")[2]] \
         if model.startswith("random-init:") else ["--checkpoint", model]
-    if _subcommand("export.cli", [*export_src, "--out", str(bundle)]):
+    print(f"signing key: {key} (a throwaway pair made for this demo; every step trusts only {pub.name})")
+    if _subcommand("export.cli", [*export_src, "--out", str(bundle), "--key", str(key)]):
         return 1
     _banner("2/5 verify: PyTorch vs onnxruntime, then the fixtures with the runtime alone")
-    if _subcommand("export.verify_cli", [str(bundle), "--checkpoint", model, "--seeds", str(args.verify_seeds)]):
+    if _subcommand("export.verify_cli", [str(bundle), "--checkpoint", model, "--seeds", str(args.verify_seeds),
+                                         *trust]):
         return 1
-    if _subcommand("export.verify_cli", [str(bundle)]):
+    if _subcommand("export.verify_cli", [str(bundle), *trust]):
         return 1
     _banner("3/5 trace every exit on the scenes")
     if traces.exists():
         traces.unlink()  # a fresh bundle: old traces belong to another export
     if _subcommand("calibration.trace_cli", [str(bundle), "--scenes", str(scenes_dir), "--out", str(traces),
-                                             "--threads", str(args.threads)]):
+                                             "--threads", str(args.threads), *trust]):
         return 1
     _banner("4/5 calibrate eta")
     budget = args.budget_ms
@@ -177,12 +195,12 @@ def run(args) -> int:
         print(f"budget: {budget:.2f} ms = the fixed-B15 policy's mean latency in this run (--budget-ms to change)")
     rc = _subcommand("calibration.cli", [str(bundle), "--traces", str(traces), "--budget-ms", f"{budget:.6f}",
                                          "--stat", args.stat, "--plots", str(out), "--write-profile",
-                                         "--json", str(out / "calibration.json")])
+                                         "--json", str(out / "calibration.json"), "--key", str(key), *trust])
     if rc:
         print("awam demo: calibration found no eta within the budget; planning with the exported default eta",
               file=sys.stderr)
     _banner("5/5 plan the scenes with the chosen eta")
-    rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads)
+    rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads, pub)
     _plans_picture(rows, out / "plans.png")
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))

@@ -69,9 +69,10 @@ def exit_cost_ms(profile: dict, exit_block: int, stat: str = "p95") -> float:
     return float(sum(profile["stages"][f"{s}@{exit_block}"][stat] for s in EXIT_STAGES))
 
 
-def write_latency_profile(bundle_dir, profile: dict) -> str:
-    """Store `profile` as the manifest's latency_profile and re-sign; returns the new manifest_sha256."""
+def write_latency_profile(bundle_dir, profile: dict, **signing) -> str:
+    """Store `profile` as the manifest's latency_profile and re-hash; returns the new manifest_sha256.
+    `signing`: signing_key / trusted_keys / allow_unsigned of calibration.manifest_edit.update_manifest."""
     from calibration.manifest_edit import load_manifest
 
     validate_profile(profile, load_manifest(bundle_dir)["exits"])
-    return update_manifest(bundle_dir, latency_profile=profile)
+    return update_manifest(bundle_dir, latency_profile=profile, **signing)

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from runtime.trust_cli import trust_kwargs
 from calibration.traces import (COMMON_STAGES, EXIT_STAGES, TraceError, TraceWriter, make_header, make_record,
                                 merge_traces, parse_shard, scene_seed, shard_of)
 
@@ -26,6 +27,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="base seed; each scene's plan seed derives from it and its id")
     parser.add_argument("--limit", type=int, help="trace at most this many new scenes")
     parser.add_argument("--no-evaluate", action="store_true", help="do not score the trajectories with scenes.evaluator")
+    parser.add_argument("--on-error", choices=("stop", "skip"), default="stop",
+                        help="a bad scene stops the run (default), or is skipped and listed in OUT.skipped.jsonl "
+                             "and the summary (exit status 1 at the end if any was skipped)")
+    from runtime.trust_cli import add_trust_arguments
+
+    add_trust_arguments(parser)
     parser.add_argument("--merge", nargs="+", metavar=("OUT", "PART"), help="merge shard traces PART... into OUT")
 
 
@@ -61,6 +68,8 @@ class TraceRunReport:
     traced: int
     evaluated: bool
     seconds: float
+    skipped: list = None
+    """(file, reason) of every scene skipped with on_error='skip'."""
 
 
 def _evaluator():
@@ -73,16 +82,21 @@ def _evaluator():
 
 def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), threads: int | None = None,
               base_seed: int = 0, evaluate: bool = True, limit: int | None = None,
-              progress: bool = True) -> TraceRunReport:
+              progress: bool = True, on_error: str = "stop", trust=None) -> TraceRunReport:
     """Trace every scene of `scenes_dir` in `shard` into `out` (resuming it), with true scores from
-    scenes.evaluator when `evaluate`. Returns what was done."""
+    scenes.evaluator when `evaluate`. Returns what was done.
+
+    A scene that cannot be read, planned or scored raises TraceError naming its file (on_error='stop'),
+    or, with on_error='skip', is listed (file, reason) in `<out>.skipped.jsonl` and the report and the
+    run goes on. `trust`: keyword arguments for load_bundle (trusted_keys, allow_unsigned, ...)."""
+    from calibration.skip_log import SkipLog
     from calibration.calibrate import bundle_identity
     from runtime.bundle import load_bundle
     from runtime.planner import Runtime
     from scenes.io import load_scene, scene_paths
 
     t0 = time.monotonic()
-    bundle = load_bundle(bundle_dir)
+    bundle = load_bundle(bundle_dir, **(trust or {}))
     manifest = bundle.manifest_dict() if hasattr(bundle, "manifest_dict") else dict(bundle.manifest)
     exits = list(bundle.exits)
     header = make_header(bundle_manifest_sha256=bundle.manifest_sha256, exits=exits, stages=COMMON_STAGES,
@@ -98,11 +112,15 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
     header["evaluator"] = "scenes.evaluator" if evaluator is not None else None
     paths = scene_paths(scenes_dir)
     writer = TraceWriter(out, header)
+    skips = SkipLog(f"{out}.skipped.jsonl", on_error)
     try:
         runtime = Runtime(bundle, intra_op_threads=threads)
         todo, in_shard = [], 0
         for path in paths:
-            scene = load_scene(path)
+            with skips.guard(path):
+                scene = load_scene(path)
+            if skips.last_failed:
+                continue
             if shard_of(scene.scene_id, shard[1]) != shard[0]:
                 continue
             in_shard += 1
@@ -112,17 +130,23 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
         if limit is not None:
             todo = todo[:limit]
         bar = Progress(len(todo), f"trace shard {shard[0]}/{shard[1]}") if progress else None
+        traced = 0
         for path in todo:
-            scene = load_scene(path)
-            seed = scene_seed(scene.scene_id, base_seed)
-            result = runtime.plan(scene.camera, scene.ego_history, scene.command, seed=seed, mode="trace")
-            record = record_from_result(scene.scene_id, seed, exits, result, evaluator, scene)
-            writer.append(record)
+            with skips.guard(path):
+                scene = load_scene(path)
+                seed = scene_seed(scene.scene_id, base_seed)
+                result = runtime.plan(scene.camera, scene.ego_history, scene.command, seed=seed, mode="trace")
+                record = record_from_result(scene.scene_id, seed, exits, result, evaluator, scene)
+            if not skips.last_failed:
+                writer.append(record)
+                traced += 1
             if bar:
-                bar.step(scene.scene_id)
+                bar.step(path.stem)
     finally:
         writer.close()
-    return TraceRunReport(str(out), shard, in_shard, already, len(todo), evaluator is not None, time.monotonic() - t0)
+        skips.close()
+    return TraceRunReport(str(out), shard, in_shard, already, traced, evaluator is not None, time.monotonic() - t0,
+                          skipped=skips.items)
 
 
 def record_from_result(scene_id: str, seed: int, exits: list[int], result, evaluator=None, scene=None) -> dict:
@@ -167,11 +191,18 @@ def run(args) -> int:
             raise ValueError("--threads must be >= 1")
         shard = parse_shard(args.shard)
         rep = run_trace(args.bundle, args.scenes, args.out, shard=shard, threads=args.threads, base_seed=args.seed,
-                        evaluate=not args.no_evaluate, limit=args.limit)
+                        evaluate=not args.no_evaluate, limit=args.limit, on_error=args.on_error,
+                        trust=trust_kwargs(args, "awam trace"))
     except (ValueError, OSError) as exc:  # TraceError, BundleError, SceneFileError are ValueErrors
         print(f"awam trace: {exc}", file=sys.stderr)
         return 2
     print(f"traced {rep.traced} scene(s) into {rep.out} (shard {rep.shard[0]}/{rep.shard[1]}: {rep.in_shard} scenes, "
           f"{rep.already_done} already present) in {rep.seconds:.1f}s"
           + ("" if rep.evaluated else "; no true scores (no evaluator)"))
+    if rep.skipped:
+        print(f"awam trace: SKIPPED {len(rep.skipped)} bad scene(s), listed in {rep.out}.skipped.jsonl:",
+              file=sys.stderr)
+        for file, reason in rep.skipped:
+            print(f"  {file}: {reason}", file=sys.stderr)
+        return 1
     return 0

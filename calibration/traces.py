@@ -247,9 +247,22 @@ class TraceWriter:
     MATCH_KEYS = ("format", "version", "bundle_manifest_sha256", "exits", "stages", "exit_stages")
 
     def __init__(self, path, header: dict):
+        from calibration.output_lock import OutputLock, OutputLocked
+
         self.path = Path(path)
         self.done: set[str] = set()
         validate_header(header, f"{self.path} (new header)")
+        try:  # one writer per file, taken before the file is read, truncated or written
+            self._lock = OutputLock(self.path)
+        except OutputLocked as exc:
+            raise TraceError(str(exc)) from None
+        try:
+            self._open(header)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _open(self, header: dict) -> None:
         if self.path.exists() and self.path.stat().st_size > 0:
             old, records, valid = read_lines(self.path)
             if old is None:
@@ -285,6 +298,7 @@ class TraceWriter:
 
     def close(self) -> None:
         self._f.close()
+        self._lock.release()
 
     def __enter__(self):
         return self

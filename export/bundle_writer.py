@@ -96,6 +96,7 @@ def prepare_out_dir(out_dir: Path) -> None:
                 raise BundleWriteError(f"{out_dir / entry}: is a symbolic link; refusing to clear it")
             shutil.rmtree(out_dir / entry, ignore_errors=True)
         (out_dir / "manifest.json").unlink()
+        (out_dir / "signature.json").unlink(missing_ok=True)  # it signed the manifest just removed
     out_dir.mkdir(parents=True, exist_ok=True)
 
 
@@ -142,13 +143,15 @@ def _progress(stream, done: int, total: int, label: str, start: float) -> None:
 
 def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
                  external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
-                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
+                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr, release: int = 1,
+                 signing_key=None) -> BundleSummary:
     """Export `model` (an AdaptiveWAM) to a bundle at `out_dir` and return what was written.
 
     source: the manifest's model.source ('checkpoint <sha256>' or 'random-init:PRESET:SEED').
     eta: the default threshold (provenance 'default'). fixture_frames: K seeded frames for the end-to-end
     fixtures (0 records per-graph fixtures only). external: 'auto' (external data above the threshold),
-    'always' or 'never'.
+    'always' or 'never'. release: the manifest's release version (runtime.release). signing_key: an
+    Ed25519 private key (or PEM path) to sign the bundle with (runtime.signing); None leaves it unsigned.
     """
     start = time.monotonic()
     out_dir = Path(out_dir)
@@ -209,6 +212,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
         "producer": _producer(),
         "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
         "latency_profile": None,
+        "release": {"version": int(release)},
     }
     manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
@@ -237,8 +241,14 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
 
     _progress(progress_stream, done, total, "validating with runtime.bundle", start)
     from runtime.bundle import load_bundle
+    from runtime.signing import load_private_key, write_signature
 
-    load_bundle(root)
+    if signing_key is None:
+        load_bundle(root, allow_unsigned=True)
+    else:
+        key = signing_key if hasattr(signing_key, "sign") else load_private_key(signing_key)
+        write_signature(root, manifest, key)
+        load_bundle(root, trusted_keys=[key.public_key()])
     _progress(progress_stream, total, total, "done", start)
     summary.seconds = time.monotonic() - start
     return summary

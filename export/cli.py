@@ -41,6 +41,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--external-data", choices=("auto", "always", "never"), default="auto",
                         help="ONNX external data: above --external-threshold-mb (auto), for every graph, "
                              "or never (default: auto)")
+    parser.add_argument("--key", metavar="PRIVATE", default=None,
+                        help="sign the bundle with this Ed25519 private key (awam keygen); default: unsigned")
+    parser.add_argument("--release", type=int, default=1, metavar="N",
+                        help="release version written to the manifest (default: 1; see awam sign --release)")
     parser.add_argument("--external-threshold-mb", type=float, default=None,
                         help="weights size above which a graph gets external data in auto mode "
                              "(default: 1984 MiB, under the 2 GiB protobuf limit)")
@@ -65,6 +69,12 @@ def run(args) -> int:
         spec = _model_source(args)
         if args.fixtures < 0:
             raise ValueError(f"--fixtures must be >= 0, got {args.fixtures}")
+        if args.release < 0:
+            raise ValueError(f"--release must be >= 0, got {args.release}")
+        if args.key is not None:
+            from runtime.signing import load_private_key
+
+            load_private_key(args.key)  # refuse a bad key before minutes of export
         if args.external_threshold_mb is not None and not args.external_threshold_mb > 0:
             raise ValueError(f"--external-threshold-mb must be > 0, got {args.external_threshold_mb}")
         check_out_dir(args.out)
@@ -84,12 +94,15 @@ def run(args) -> int:
         else int(args.external_threshold_mb * 2**20)
     try:
         summary = write_bundle(model, args.out, source=source, eta=args.eta, fixture_frames=args.fixtures,
-                               external=args.external_data, external_threshold_bytes=threshold)
+                               external=args.external_data, external_threshold_bytes=threshold,
+                               release=args.release, signing_key=args.key)
     except (BundleWriteError, ValueError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
     print(summary.table())
     print(f"\nbundle {summary.out_dir}: {len(summary.graphs)} graphs, {summary.fixture_plans} end-to-end fixtures, "
           f"{bundle_size(summary.out_dir) / 2**20:.2f} MiB on disk, {summary.seconds:.0f} s; "
-          f"model {source}; manifest_sha256 {summary.manifest_sha256[:16]}...")
+          f"model {source}; manifest_sha256 {summary.manifest_sha256[:16]}..."
+          + (f"; signed with {args.key}" if args.key else "; UNSIGNED (no --key: the runtime loads it only with "
+             "--allow-unsigned; sign it with 'awam sign B --key PRIVATE')"))
     return 0

@@ -196,7 +196,7 @@ def _fixture_graph_cases(bundle) -> dict:
 
 def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
                   traj_tol_m: float = DEFAULT_TRAJECTORY_TOL_M, q_tol: float = DEFAULT_Q_TOL_POINTS,
-                  providers=("CPUExecutionProvider",), progress_stream=None) -> dict:
+                  providers=("CPUExecutionProvider",), progress_stream=None, trust: dict | None = None) -> dict:
     """Full PyTorch-vs-onnxruntime report for `model` (an AdaptiveWAM) and the bundle at `bundle_dir`.
 
     Raises runtime.bundle.BundleError for a bundle the runtime refuses and VerifyError when the model's
@@ -208,7 +208,10 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     from export.reference import DEFAULT_ETAS, frame_plan_cases, graph_cases, plan_cases, random_frame, reference_plan
     from runtime.planner import Runtime
 
-    bundle = load_bundle(bundle_dir)
+    from runtime.fixtures_validate import validate_fixtures
+
+    bundle = load_bundle(bundle_dir, **(trust or {}))  # trust: load_bundle's trusted_keys / allow_unsigned
+    validate_fixtures(bundle)
     manifest = bundle.manifest_dict()
     if json.loads(json.dumps(model.cfg.to_dict())) != manifest["model"]["config"]:
         raise VerifyError(f"{bundle.root}/manifest.json: model.config differs from the config of {source}; "

@@ -34,6 +34,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="end-to-end trajectory tolerance in metres (default: 0.01)")
     parser.add_argument("--q-tol", type=float, default=0.05, help="end-to-end Q tolerance in points (default: 0.05)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    from runtime.trust_cli import add_trust_arguments
+
+    add_trust_arguments(parser)
 
 
 def _print(report: dict, as_json: bool, formatter) -> None:
@@ -42,12 +45,14 @@ def _print(report: dict, as_json: bool, formatter) -> None:
 
 def run(args) -> int:
     from runtime.bundle import BundleError
+    from runtime.trust_cli import trust_kwargs
 
+    trust = trust_kwargs(args, "awam verify")
     if args.checkpoint is None:
         from runtime.fixtures_check import check_bundle_fixtures, format_report
 
         try:
-            report = check_bundle_fixtures(args.bundle, json=args.json)
+            report = check_bundle_fixtures(args.bundle, json=args.json, trust=trust)
         except BundleError as exc:
             print(f"awam verify: refused {args.bundle}: {exc}", file=sys.stderr)
             return 2
@@ -66,7 +71,7 @@ def run(args) -> int:
     try:
         model, source = load_model(args.checkpoint)
         report = verify_bundle(args.bundle, model, source, seeds=args.seeds, traj_tol_m=args.trajectory_tol_m,
-                               q_tol=args.q_tol, progress_stream=sys.stderr)
+                               q_tol=args.q_tol, progress_stream=sys.stderr, trust=trust)
     except (ModelSourceError, VerifyError) as exc:
         print(f"awam verify: {exc}", file=sys.stderr)
         return 2

@@ -7,6 +7,9 @@ external-data file, the ONNX file parsed from the hashed bytes without loading e
 EXTERNAL tensor's location (any depth) listed for that graph and within its file, standard operator
 domains only, the opset, and the graph's IO signature (names, dtypes, shapes incl. symbolic dims, compared
 as strings, never evaluated) equal to the manifest's. Any failure raises `BundleError` naming the file.
+Trust comes first: right after manifest.json parses, its signature (runtime.signing) is checked against
+the caller's trusted keys; then the release version against the caller's state file (runtime.release);
+after the graphs, the manifest's fields against their IO shapes and a memory bound (runtime.semantic).
 """
 from __future__ import annotations
 
@@ -88,6 +91,12 @@ class Bundle:
     exits: tuple[int, ...]
     eta: float
     graphs: Mapping[str, GraphSpec]
+    trust: object = None
+    """runtime.signing.Trust: how the signature check accepted the bundle (None: not from load_bundle)."""
+    release: int = 0
+    """manifest release.version (runtime.release)."""
+    release_state: str | None = None
+    """The release state file load_bundle checked against; Runtime records this release in it."""
 
     def config(self) -> dict:
         return json.loads(json.dumps(_thaw(self.manifest["model"]["config"])))
@@ -189,6 +198,8 @@ def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int) -> Grap
         model = parse_model(raw)
     except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError and others
         raise BundleError(f"{rel}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
+    if not model.HasField("graph") or not model.opset_import:
+        raise BundleError(f"{rel}: not an ONNX model ({len(raw)} bytes, no graph or no opset_import)")
     graph_dir = os.path.dirname(graph_file.path)
     for ref in external_refs(model):
         if ref.problem:
@@ -233,8 +244,19 @@ def _check_shapes(graphs: dict[str, GraphSpec], exits: tuple[int, ...]) -> None:
                                   f"prologue's hidden is {hidden.dtype}{list(hidden.shape)}")
 
 
-def load_bundle(path: str | os.PathLike) -> Bundle:
-    """Validate the bundle at `path` completely and describe it; raises BundleError on any problem."""
+def load_bundle(path: str | os.PathLike, *, trusted_keys=None, allow_unsigned: bool = False,
+                release_state: str | os.PathLike | None = None, memory_limit_bytes: int | None = None) -> Bundle:
+    """Validate the bundle at `path` completely and describe it; raises BundleError on any problem.
+
+    trusted_keys: Ed25519 public keys (PEM paths, PEM bytes or key objects); the bundle's signature.json
+    must verify with one of them (runtime.signing). allow_unsigned=True loads an unsigned bundle (tests,
+    development). release_state: the vehicle's last-run release file (runtime.release); an older release
+    is refused. memory_limit_bytes: bound on buffers + weights (runtime.semantic, default 4 GiB).
+    """
+    from runtime import release as release_rules
+    from runtime.semantic import DEFAULT_MEMORY_LIMIT_BYTES, check_semantics
+    from runtime.signing import verify_signature
+
     root = os.path.realpath(os.fspath(path))
     if not os.path.isdir(root):
         raise BundleError(f"{path}: not a bundle directory (does not exist or is not a directory)")
@@ -248,6 +270,7 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
         data = manifest_schema.parse_manifest_bytes(raw)
     except ValueError as exc:
         raise BundleError(f"{MANIFEST}: {exc}") from None
+    trust = verify_signature(root, data, trusted_keys, allow_unsigned)  # before anything else is believed
     problems = manifest_schema.check_manifest(data)
     if problems:
         shown = "; ".join(problems[:8]) + (f"; and {len(problems) - 8} more" if len(problems) > 8 else "")
@@ -256,9 +279,18 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
     if digest != data["manifest_sha256"]:
         raise BundleError(f"{MANIFEST}: manifest_sha256 {data['manifest_sha256']} does not match its content "
                           f"({digest}); the manifest was edited without re-signing")
+    try:
+        release = release_rules.release_of(data)
+        if release_state is not None:
+            release_rules.check_release(release_state, release, digest)
+    except ValueError as exc:
+        raise BundleError(f"{MANIFEST}: {exc}") from None
     exits = tuple(data["exits"])
     kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
+    check_semantics(data, graphs, exits, DEFAULT_MEMORY_LIMIT_BYTES if memory_limit_bytes is None
+                    else memory_limit_bytes)
     return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,
-                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs))
+                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs), trust=trust, release=release,
+                  release_state=None if release_state is None else os.fspath(release_state))

@@ -74,8 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--plans", type=int, default=0, help="also time M plans per mode (full, trace)")
+    from runtime.trust_cli import add_trust_arguments, trust_kwargs
+
+    add_trust_arguments(parser)
     args = parser.parse_args(argv)
-    bundle = load_bundle(args.bundle)
+    bundle = load_bundle(args.bundle, **trust_kwargs(args, "runtime.call_overhead"))
     graph = args.graph or bundle.segment(0).name
     print(f"{graph}: median us per call over {args.calls} calls, {args.threads} threads")
     for style, us in call_styles(bundle, graph, args.calls, args.threads).items():

@@ -32,7 +32,10 @@ def read_rgb(path: str) -> "np.ndarray":
 
     if not os.path.isfile(path):
         raise ValueError(f"{path}: image file does not exist")
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    try:
+        image = cv2.imread(path, cv2.IMREAD_COLOR)
+    except cv2.error as exc:  # e.g. a header claiming more pixels than opencv's limit
+        raise ValueError(f"{path}: not a readable image ({' '.join(str(exc).split())[-200:]})") from None
     if image is None:
         raise ValueError(f"{path}: not a readable image (opencv could not decode it)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -50,6 +53,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline-ms", type=float, default=None, help="per-frame deadline in ms")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    from runtime.trust_cli import add_trust_arguments
+
+    add_trust_arguments(parser)
 
 
 def _result_dict(result, bundle_dir: str) -> dict:
@@ -94,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from runtime.bundle import BundleError, load_bundle
     from runtime.planner import Runtime, command_one_hot
+    from runtime.trust_cli import trust_kwargs
 
     try:
         image = read_rgb(args.image)
@@ -101,11 +108,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"awam plan: {exc}", file=sys.stderr)
         return 2
     try:
-        bundle = load_bundle(args.bundle)
+        bundle = load_bundle(args.bundle, **trust_kwargs(args, "awam plan"))
+        runtime = Runtime(bundle, intra_op_threads=args.threads)
     except BundleError as exc:
         print(f"awam plan: bad bundle {args.bundle}: {exc}", file=sys.stderr)
         return 2
-    runtime = Runtime(bundle, intra_op_threads=args.threads)
     runtime.warm_up()  # the printed timings are those of a warm runtime, as on a vehicle
     try:
         result = runtime.plan(image, straight_history(args.speed), command_one_hot(args.command), seed=args.seed,

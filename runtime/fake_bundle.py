@@ -227,7 +227,7 @@ def write_fake_fixtures(root: str, seed: int = 0) -> dict:
     from runtime.bundle import load_bundle
     from runtime.planner import Runtime, command_one_hot
 
-    bundle = load_bundle(root)
+    bundle = load_bundle(root, allow_unsigned=True)  # a test bundle, written and read by the same process
     os.makedirs(os.path.join(root, "fixtures"), exist_ok=True)
     rng = np.random.default_rng(seed)
     index = {"format": "adaptive-wam-fixtures", "version": 1, "graphs": {}, "plans": []}

@@ -166,11 +166,15 @@ def _check_plans(bundle, index: dict, tolerances: dict, providers, threads) -> l
 
 
 def check_bundle_fixtures(bundle_dir: str, json: bool = False, providers=("CPUExecutionProvider",),
-                          threads: int | None = None) -> dict[str, Any]:
+                          threads: int | None = None, trust: dict | None = None) -> dict[str, Any]:
     """Validate the bundle, replay its fixtures, and return the report (dict; with json=True also
     JSON-serialisable as is). report['ok'] is the verdict. Raises BundleError for an unreadable bundle or
-    fixture set (a refusal, not a numeric failure)."""
-    bundle = load_bundle(bundle_dir)
+    fixture set (a refusal, not a numeric failure). `trust`: load_bundle keyword arguments (trusted_keys,
+    allow_unsigned, release_state)."""
+    from runtime.fixtures_validate import validate_fixtures
+
+    bundle = load_bundle(bundle_dir, **(trust or {}))
+    validate_fixtures(bundle)  # every fixture file read and checked once before any is replayed
     index = _read_index(bundle.root)
     tolerances = dict(DEFAULT_TOLERANCES)
     tolerances.update({k: float(v) for k, v in (index.get("tolerances") or {}).items() if k in tolerances})

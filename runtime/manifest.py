@@ -53,11 +53,16 @@ def expected_graphs(exits: list[int], text_graph: str | None) -> dict[str, str]:
     return names
 
 
-def canonical_sha256(manifest: dict) -> str:
-    """sha256 hex of the canonical JSON (sort_keys, no spaces) of every key except manifest_sha256."""
+def canonical_bytes(manifest: dict) -> bytes:
+    """The canonical JSON (sort_keys, no spaces, ASCII) of every key except manifest_sha256: what
+    manifest_sha256 hashes and what a bundle signature (runtime.signing) signs."""
     body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode("utf-8")
+
+
+def canonical_sha256(manifest: dict) -> str:
+    """sha256 hex of `canonical_bytes(manifest)`."""
+    return hashlib.sha256(canonical_bytes(manifest)).hexdigest()
 
 
 def sign(manifest: dict) -> dict:
@@ -83,15 +88,44 @@ def parse_manifest_bytes(raw: bytes) -> dict:
     def no_constants(name):
         raise ValueError(f"non-finite number {name}")
 
+    def finite_float(text):
+        value = float(text)
+        if not math.isfinite(value):
+            raise ValueError(f"number {text[:40]} is out of the float range")
+        return value
+
     try:
-        data = json.loads(raw.decode("utf-8"), object_pairs_hook=no_duplicates, parse_constant=no_constants)
+        data = json.loads(raw.decode("utf-8"), object_pairs_hook=no_duplicates, parse_constant=no_constants,
+                          parse_float=finite_float)
+    except RecursionError:
+        raise ValueError("is nested too deeply to read") from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"is not UTF-8 ({exc})") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"is not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise ValueError(f"top level must be an object, got {type(data).__name__}")
+    depth = nesting_depth(data)
+    if depth > MAX_NESTING:
+        raise ValueError(f"is nested {depth} levels deep, more than the {MAX_NESTING} allowed")
     return data
+
+
+MAX_NESTING = 32
+"""Deepest nesting of objects/lists a manifest may have (the schema needs 6)."""
+
+
+def nesting_depth(value) -> int:
+    """Depth of nested dicts/lists (a scalar is 0), computed without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is None:
+            continue
+        deepest = max(deepest, depth)
+        stack.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
+    return deepest
 
 
 class _Checker:
@@ -289,9 +323,9 @@ def check_manifest(data: dict) -> list[str]:
         for name in sorted(set(graphs) - set(expected)):
             c.fail(f"graphs.{name}", "not a graph this bundle layout has")
         for name, kind in expected.items():
-            spec = graphs.get(name)
-            if spec is None:
+            if name not in graphs:
                 continue
+            spec = graphs[name]
             here = f"graphs.{name}"
             if not isinstance(spec, dict):
                 c.fail(here, "expected an object")

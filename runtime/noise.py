@@ -21,16 +21,8 @@ def head_noise_steps_key(exit_block: int) -> str:
     return f"head_noise_steps/{int(exit_block)}"
 
 
-def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
-    """Noise for one plan from `AWAMConfig.to_dict()` and a seed, drawn with numpy.random.default_rng(seed).
-
-    Keys and draw order (each `rng.standard_normal(shape, dtype=float32)`):
-    1. "video_noise": [z, F_lat - 1, H/16, W/16], the future latent frames (z = image_encoder.z_dim,
-       F_lat = 1 + (num_frames - 1) // vae_stride[0], H, W the camera size, strides from camera.vae_stride);
-    2. for each exit e in config["exits"] order (1-based block counts, written in decimal):
-       "head_noise_init/<e>": [horizon, action_dim] (the DDIM start x_T), then
-       "head_noise_steps/<e>": [len(ddim_timesteps), horizon, action_dim] (used only where ddim_eta > 0).
-    """
+def noise_shapes(config: Mapping) -> dict[str, tuple[int, ...]]:
+    """Key -> shape of every draw of `draw_plan_noise`, in draw order; ValueError for a bad config."""
     try:
         z_dim = int(config["image_encoder"]["z_dim"])
         camera = config["camera"]
@@ -41,13 +33,27 @@ def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
         traj_shape = (int(head["horizon"]), int(head["action_dim"]))
         n_steps = len(head["ddim_timesteps"])
         exits = [int(e) for e in config["exits"]]
-    except (KeyError, TypeError, ValueError) as error:
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError) as error:
         raise ValueError(f"config is not an AWAMConfig dict (missing or bad field: {error})") from None
+    shapes = {video_noise_key(): (z_dim, latent_frames - 1, h, w)}
+    for exit_block in exits:
+        shapes[head_noise_init_key(exit_block)] = traj_shape
+        shapes[head_noise_steps_key(exit_block)] = (n_steps, *traj_shape)
+    return shapes
+
+
+def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
+    """Noise for one plan from `AWAMConfig.to_dict()` and a seed, drawn with numpy.random.default_rng(seed).
+
+    Keys and draw order (each `rng.standard_normal(shape, dtype=float32)`, shapes from `noise_shapes`):
+    1. "video_noise": [z, F_lat - 1, H/16, W/16], the future latent frames (z = image_encoder.z_dim,
+       F_lat = 1 + (num_frames - 1) // vae_stride[0], H, W the camera size, strides from camera.vae_stride);
+    2. for each exit e in config["exits"] order (1-based block counts, written in decimal):
+       "head_noise_init/<e>": [horizon, action_dim] (the DDIM start x_T), then
+       "head_noise_steps/<e>": [len(ddim_timesteps), horizon, action_dim] (used only where ddim_eta > 0).
+    """
+    shapes = noise_shapes(config)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
-    noise = {video_noise_key(): rng.standard_normal((z_dim, latent_frames - 1, h, w), dtype=np.float32)}
-    for exit_block in exits:
-        noise[head_noise_init_key(exit_block)] = rng.standard_normal(traj_shape, dtype=np.float32)
-        noise[head_noise_steps_key(exit_block)] = rng.standard_normal((n_steps, *traj_shape), dtype=np.float32)
-    return noise
+    return {key: rng.standard_normal(shape, dtype=np.float32) for key, shape in shapes.items()}

@@ -10,6 +10,7 @@ Timings (ms) use the stage names of the contract: 'preprocess', 'text', 'image_e
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -18,10 +19,11 @@ from typing import Mapping
 import numpy as np
 import numpy.random  # noqa: F401 - lazily imported by numpy otherwise, on the first frame's clock
 
-from runtime.bundle import Bundle
+from runtime.bundle import Bundle, BundleError
 from runtime.gamma import Gamma
 from runtime.noise import draw_plan_noise, head_noise_init_key, head_noise_steps_key, video_noise_key
 from runtime.preprocess import preprocess
+from runtime.release import record_release
 from runtime.session import StageRunner
 from runtime.text import build_caption, tokenize
 
@@ -67,16 +69,40 @@ def head_inputs(ego_history: np.ndarray, command: np.ndarray) -> tuple[np.ndarra
     return ego_status, ego_history[:, :3].reshape(12).astype(np.float32)
 
 
+class PlanError(ValueError):
+    """A frame the planner refuses, or a stage that produced a non-finite output (the message names it)."""
+
+
+ORIGIN_TOLERANCE = 1e-3
+"""|x|, |y| (m) and |heading| (rad) of the current ego pose allowed around the origin: the history is in
+the current rear-axle frame, so its last row is (0, 0, 0) up to float noise."""
+
+
 def _check_frame(ego_history, command) -> tuple[np.ndarray, np.ndarray]:
-    ego_history = np.asarray(ego_history, dtype=np.float32)
-    command = np.asarray(command, dtype=np.float32)
+    try:
+        ego_history = np.asarray(ego_history, dtype=np.float32)
+        command = np.asarray(command, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise PlanError(f"ego_history and command must be numeric arrays ({exc})") from None
     if ego_history.shape != (4, 7):
-        raise ValueError(f"ego_history must be [4, 7] (x, y, heading, vx, vy, ax, ay), got {ego_history.shape}")
+        raise PlanError(f"ego_history must be [4, 7] (x, y, heading, vx, vy, ax, ay), got {ego_history.shape}")
     if command.shape != (4,):
-        raise ValueError(f"command must be one-hot [4] (left, straight, right, unknown), got {command.shape}")
+        raise PlanError(f"command must be one-hot [4] (left, straight, right, unknown), got {command.shape}")
     if not (np.all(np.isfinite(ego_history)) and np.all(np.isfinite(command))):
-        raise ValueError("ego_history and command must be finite")
+        raise PlanError("ego_history and command must be finite")
+    if np.count_nonzero(command == 1.0) != 1 or np.count_nonzero(command) != 1:
+        raise PlanError(f"command must be one-hot (one 1, three 0), got {command.tolist()}")
+    pose = ego_history[-1, :3]
+    if np.max(np.abs(pose)) > ORIGIN_TOLERANCE:
+        raise PlanError(f"ego_history's current row must be at the origin (x, y, heading within "
+                        f"{ORIGIN_TOLERANCE}), got {pose.tolist()}")
     return ego_history, command
+
+
+def _check_finite(array: np.ndarray, stage: str, name: str) -> None:
+    if not np.all(np.isfinite(array)):
+        raise PlanError(f"stage '{stage}' produced a non-finite {name} ({int(np.sum(~np.isfinite(array)))} of "
+                        f"{array.size} values NaN/inf); no plan is returned")
 
 
 def command_one_hot(name: str) -> np.ndarray:
@@ -107,14 +133,26 @@ class LatencyProfile:
 
 
 class Runtime:
-    """A bundle's sessions, ready to plan frames. Not thread-safe (the bound buffers are shared)."""
+    """A bundle's sessions, ready to plan frames.
+
+    Thread use: `plan` (and `warm_up`) serialise on one lock, because every stage reads and writes the
+    same bound buffers; a second thread waits for the first frame to finish (it never sees another
+    frame's buffers). For parallel planning build one Runtime per thread.
+    """
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
                  text_cache_size: int = 256, allow_spinning: bool = False) -> None:
+        if not isinstance(bundle, Bundle) or bundle.trust is None:
+            raise BundleError("Runtime needs a Bundle returned by runtime.bundle.load_bundle(path, "
+                              "trusted_keys=[...]) (or allow_unsigned=True), which checks its signature; got "
+                              f"{type(bundle).__name__} without a trust decision")
         self.bundle = bundle
+        self._lock = threading.RLock()
         self.config = bundle.config()
         self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning)
+        if bundle.release_state is not None:  # the sessions exist: this release is the one the vehicle runs
+            record_release(bundle.release_state, bundle.release, bundle.manifest_sha256)
         self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])
         self.preprocessing = bundle.manifest["preprocessing"]
         self.n_tokens = int(bundle.manifest["text"]["n_tokens"])
@@ -133,9 +171,10 @@ class Runtime:
         pre = self.preprocessing["backbone"]
         image = np.zeros((int(pre["height"]), int(pre["width"]), 3), dtype=np.uint8)
         history = np.zeros((4, 7), dtype=np.float32)
-        for _ in range(frames):
-            self.plan(image, history, np.array([0, 0, 0, 1], dtype=np.float32), seed=0, mode="trace")
-        self._text_cache.clear()
+        with self._lock:
+            for _ in range(frames):
+                self.plan(image, history, np.array([0, 0, 0, 1], dtype=np.float32), seed=0, mode="trace")
+            self._text_cache.clear()
 
     # -- per-frame pieces ------------------------------------------------------------------------------
 
@@ -157,24 +196,28 @@ class Runtime:
             if seed is None:
                 raise ValueError("plan needs a seed or an explicit noise dict")
             return draw_plan_noise(self.config, seed)
+        if not isinstance(noise, Mapping):
+            raise PlanError(f"noise must be a mapping of arrays, got {type(noise).__name__}")
         for key, shape in self._noise_shapes.items():
             if key not in noise:
-                raise ValueError(f"noise has no '{key}' (keys: {', '.join(sorted(noise))})")
+                raise PlanError(f"noise has no '{key}' (keys: {', '.join(sorted(map(str, noise)))})")
             value = np.asarray(noise[key])
             if value.shape != tuple(shape) or value.dtype != np.float32:
-                raise ValueError(f"noise '{key}' is {value.dtype} {value.shape}, expected float32 {tuple(shape)}")
+                raise PlanError(f"noise '{key}' is {value.dtype} {value.shape}, expected float32 {tuple(shape)}")
+            if not np.all(np.isfinite(value)):
+                raise PlanError(f"noise '{key}' contains NaN or infinite values")
         return noise
 
     def _exits_to_decode(self, mode: str, exit: int | None) -> list[int]:
         exits = self.bundle.exits
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if not isinstance(mode, str) or mode not in MODES:
+            raise PlanError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "fixed":
-            if exit not in exits:
-                raise ValueError(f"fixed mode needs exit in {list(exits)}, got {exit}")
-            return [exit]
+            if isinstance(exit, bool) or not isinstance(exit, (int, np.integer)) or int(exit) not in exits:
+                raise PlanError(f"fixed mode needs exit in {list(exits)} (an int), got {exit!r}")
+            return [int(exit)]
         if exit is not None:
-            raise ValueError(f"exit is only for mode 'fixed' (mode is {mode!r})")
+            raise PlanError(f"exit is only for mode 'fixed' (mode is {mode!r})")
         return [exits[-1]] if mode == "full" else list(exits)
 
     def _exit_cost_ms(self, segments_run: int, exit_block: int) -> float:
@@ -198,17 +241,25 @@ class Runtime:
         would pass the deadline, stop and return the best so far with deadline_hit (the first exit decoded
         always runs, flagged when predicted to overrun).
         """
+        with self._lock:  # one frame at a time: the stages share bound buffers (see the class docstring)
+            return self._plan(image_uint8_rgb, ego_history, command, seed, noise, mode, eta, exit, deadline_ms)
+
+    def _plan(self, image_uint8_rgb, ego_history, command, seed, noise, mode, eta, exit, deadline_ms) -> PlanResult:
         clock = time.perf_counter
         start = clock()
         to_decode = self._exits_to_decode(mode, exit)
         if eta is None:
             eta = self.bundle.eta
+        if isinstance(eta, bool) or not isinstance(eta, (int, float, np.integer, np.floating)):
+            raise PlanError(f"eta must be a number, got {eta!r}")
         eta = float(eta)
         if math.isnan(eta):
-            raise ValueError("eta is NaN")
+            raise PlanError("eta is NaN")
         stop_eta = eta if mode == "adaptive" else math.inf
-        if deadline_ms is not None and not (deadline_ms > 0 and math.isfinite(deadline_ms)):
-            raise ValueError(f"deadline_ms must be a positive finite number, got {deadline_ms}")
+        if deadline_ms is not None and (isinstance(deadline_ms, bool)
+                                        or not isinstance(deadline_ms, (int, float, np.integer, np.floating))
+                                        or not (deadline_ms > 0 and math.isfinite(deadline_ms))):
+            raise PlanError(f"deadline_ms must be a positive finite number, got {deadline_ms!r}")
         ego_history, command = _check_frame(ego_history, command)
         noise = self._noise(seed, noise)
         run, store = self.runner.run, self.runner.store
@@ -256,8 +307,13 @@ class Runtime:
                 t = clock()
                 run(key)
                 timings[key] = (clock() - t) * 1e3
+            trajectory = store.read(f"trajectory@{b}")[0]
+            _check_finite(trajectory, f"head@{b}", "trajectory")
             components = store.read(f"components@{b}")[0]
-            attempt = ExitAttempt(b, store.read(f"trajectory@{b}")[0], components, self.gamma.q(components))
+            _check_finite(components, f"scorer_traj@{b}", "components")
+            attempt = ExitAttempt(b, trajectory, components, self.gamma.q(components))
+            if not math.isfinite(attempt.q):
+                raise PlanError(f"Q of exit {b} is {attempt.q} (Gamma of the scorer_traj@{b} components)")
             attempts.append(attempt)
             if best is None or attempt.q > best.q:  # strictly greater: ties keep the earlier exit
                 best = attempt

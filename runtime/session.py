@@ -136,6 +136,20 @@ def session_options(intra_op_threads: int | None, inter_op_threads: int | None,
     return so
 
 
+def _session(spec, options: ort.SessionOptions, providers: tuple) -> ort.InferenceSession:
+    """onnxruntime session of one validated graph; a graph onnxruntime refuses is a BundleError naming it."""
+    from runtime.bundle import BundleError
+
+    try:
+        return ort.InferenceSession(spec.session_source(), options, providers=list(providers))
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001 - Fail, InvalidGraph, MemoryError (bad_alloc), ...
+        text = " ".join(str(exc).split())[:300]
+        raise BundleError(f"{spec.file.rel}: onnxruntime cannot build a session ({type(exc).__name__}: {text})") \
+            from None
+
+
 class StageRunner:
     """Sessions for every graph of a bundle, the store, and one IOBinding per stage bound once."""
 
@@ -154,8 +168,7 @@ class StageRunner:
         self.device = device_for(self.providers)
         self.stages = stage_table(bundle)
         options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
-        self.sessions = {name: ort.InferenceSession(spec.session_source(), options, providers=list(self.providers))
-                         for name, spec in bundle.graphs.items()}
+        self.sessions = {name: _session(spec, options, self.providers) for name, spec in bundle.graphs.items()}
         self.store = ValueStore(self.device)
         for stage in self.stages.values():
             graph = bundle.graphs[stage.graph]

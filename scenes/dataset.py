@@ -116,6 +116,31 @@ def _generate_one(job: _Job) -> dict:
     return {"index": job.index, "status": "failed", "scenario": scenario, "dropped": dropped, "command": None}
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool initializer: the kernel sends this worker SIGKILL when the parent dies (Linux prctl
+    PR_SET_PDEATHSIG), so killing `awam scenes generate` never leaves workers running. Where prctl is
+    not available a watcher thread polls the parent instead."""
+    import ctypes
+    import signal
+    import threading
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0:  # 1 = PR_SET_PDEATHSIG
+            if os.getppid() != parent_pid:  # the parent died before prctl took effect
+                os._exit(1)
+            return
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def generate(out: str | os.PathLike, n: int, split: str, seed: int, workers: int = 1,
              camera: CameraModel | None = None, cycle_scenarios: bool = False, show_progress: bool = True,
              first_index: int = 0) -> GenerationSummary:
@@ -137,7 +162,8 @@ def generate(out: str | os.PathLike, n: int, split: str, seed: int, workers: int
         results = map(_generate_one, jobs)
         _collect(summary, results, len(jobs), label, show_progress, progress)
     else:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
+        with multiprocessing.get_context("fork").Pool(workers, initializer=_die_with_parent,
+                                                      initargs=(os.getpid(),)) as pool:
             _collect(summary, pool.imap_unordered(_generate_one, jobs), len(jobs), label, show_progress, progress)
     summary.wall_s = time.monotonic() - start
     summary.failed_indices.sort()

@@ -138,6 +138,9 @@ def _validate_arrays(arrays: dict[str, np.ndarray], where: str) -> dict:
                 raise SceneFileError(f"{where}: field '{name}' has shape {value.shape}, expected {_shape_text(shape)}")
         if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
             raise SceneFileError(f"{where}: field '{name}' has non-finite values")
+    if sizes["M"] < 1 or sizes["S"] < 1:
+        raise SceneFileError(f"{where}: field 'lane_points' has {sizes['M']} points on {sizes['S']} strips; a scene "
+                             "needs at least one lane (the evaluator measures against the lanes)")
     if sizes["H"] < 8 or sizes["W"] < 8:
         raise SceneFileError(f"{where}: field 'camera' is {sizes['W']} x {sizes['H']}, at least 8 x 8 expected")
     command = arrays["command"]
@@ -164,8 +167,12 @@ def _parse_meta(arrays: dict[str, np.ndarray], where: str) -> dict:
         raise SceneFileError(f"{where}: field '{META_FIELD}' must be uint8 [n] UTF-8 JSON, got {raw.dtype} {raw.shape}")
     try:
         meta = json.loads(raw.tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except RecursionError:
+        raise SceneFileError(f"{where}: field '{META_FIELD}' is nested too deeply to read") from None
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, or an int of too many digits
         raise SceneFileError(f"{where}: field '{META_FIELD}' is not valid UTF-8 JSON ({exc})") from None
+    if _nesting_depth(meta) > META_MAX_NESTING:
+        raise SceneFileError(f"{where}: field '{META_FIELD}' is nested more than {META_MAX_NESTING} levels deep")
     if not isinstance(meta, dict):
         raise SceneFileError(f"{where}: field '{META_FIELD}' must be a JSON object")
     for key, kind in META_REQUIRED.items():
@@ -182,6 +189,15 @@ def _parse_meta(arrays: dict[str, np.ndarray], where: str) -> dict:
         if key in meta and not (isinstance(meta[key], (int, float)) and 0 <= meta[key] < 50):
             raise SceneFileError(f"{where}: field '{META_FIELD}' key '{key}' must be a number in [0, 50)")
     return meta
+
+
+META_MAX_NESTING = 16
+
+
+def _nesting_depth(value) -> int:
+    from runtime.manifest import nesting_depth  # the one non-recursive depth count (numpy/stdlib only)
+
+    return nesting_depth(value)
 
 
 def _shape_text(shape: tuple) -> str:

@@ -9,8 +9,17 @@ import sys
 from tests.conftest import ROOT
 
 
+UNSIGNED_OK = ("plan", "verify", "trace", "bench")
+"""Subcommands that read an (unsigned, test-made) bundle: they get --allow-unsigned (docs/bundle.md)."""
+
+
+def _unsigned(args) -> list[str]:
+    args = [str(a) for a in args]
+    return args + ["--allow-unsigned"] if args and args[0] in UNSIGNED_OK and "--merge" not in args else args
+
+
 def _awam(*args, timeout=900):
-    return subprocess.run([sys.executable, "-m", "awam", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "awam", *_unsigned(args)], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -37,7 +46,7 @@ def test_bench_profile_is_stored_and_the_bundle_still_validates(tiny_bundle, tmp
     shutil.copytree(tiny_bundle, bundle)
     proc = _awam("bench", str(bundle), "--profile", "--threads", "1")
     assert proc.returncode == 0, proc.stderr
-    loaded = load_bundle(bundle)  # re-signed: the signature check passes
+    loaded = load_bundle(bundle, allow_unsigned=True)  # re-signed: the signature check passes
     profile = loaded.manifest["latency_profile"]
     assert profile["source"]["scene_count"] == len(list((ROOT / "scenes" / "fixtures").glob("*.npz")))
     assert all(profile["stages_ms"][f"segment@{b}"] > 0 for b in loaded.exits)

@@ -55,7 +55,7 @@ def rehash_graph(root, name):
 
 def refused(root, *fragments):
     with pytest.raises(BundleError) as info:
-        load_bundle(root)
+        load_bundle(root, allow_unsigned=True)
     message = str(info.value)
     for fragment in fragments:
         assert fragment in message, message
@@ -63,7 +63,7 @@ def refused(root, *fragments):
 
 
 def test_pristine_bundle_loads(bundle):
-    loaded = load_bundle(bundle)
+    loaded = load_bundle(bundle, allow_unsigned=True)
     assert loaded.exits == tuple(tiny().exits)
     assert loaded.graphs[EXTERNAL].external_data[0].rel == f"graphs/{EXTERNAL}.onnx.data"
 
@@ -244,7 +244,7 @@ def test_sessions_run_the_validated_bytes_not_a_file_swapped_afterwards(bundle):
 
     from runtime.planner import Runtime
 
-    loaded = load_bundle(bundle)
+    loaded = load_bundle(bundle, allow_unsigned=True)
     reference = Runtime(loaded).plan(np.zeros((128, 256, 3), np.uint8), np.zeros((4, 7), np.float32),
                                      np.array([0, 1, 0, 0], np.float32), seed=0, mode="trace")
     for name, spec in loaded.graphs.items():

@@ -22,8 +22,17 @@ SEED = 0
 SOURCE = f"random-init:tiny:{SEED}"
 
 
+UNSIGNED_OK = ("plan", "verify", "trace", "bench")
+"""Subcommands that read an (unsigned, test-made) bundle: they get --allow-unsigned (docs/bundle.md)."""
+
+
+def _unsigned(args) -> list[str]:
+    args = [str(a) for a in args]
+    return args + ["--allow-unsigned"] if args and args[0] in UNSIGNED_OK and "--merge" not in args else args
+
+
 def _awam(*args, check=True, env=None, timeout=900) -> subprocess.CompletedProcess:
-    result = subprocess.run([*AWAM, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    result = subprocess.run([*AWAM, *_unsigned(args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
     if check and result.returncode != 0:
         raise AssertionError(f"awam {' '.join(args)} -> {result.returncode}\n{result.stdout}\n{result.stderr}")
     return result
@@ -179,7 +188,7 @@ def test_forced_external_data_loads_in_the_runtime_and_matches(bundle, manifest,
     entry.update(_file_entry(copy, exported.path))
     entry["external_data"] = [_file_entry(copy, data_file)]
     (copy / "manifest.json").write_text(json.dumps(sign(manifest)))
-    loaded = load_bundle(copy)
+    loaded = load_bundle(copy, allow_unsigned=True)
     assert [f.rel for f in loaded.graphs["segment_15_18"].external_data] == ["graphs/segment_15_18.onnx.data"]
     session = ort.InferenceSession(loaded.graphs["segment_15_18"].file.path, providers=["CPUExecutionProvider"])
     ours = session.run(["hidden_out"], inputs)[0]
@@ -219,7 +228,7 @@ def test_verify_detects_a_different_model(bundle, manifest):
     from runtime.bundle import load_bundle
 
     other = load_model("random-init:tiny:1")[0]
-    loaded = load_bundle(bundle)
+    loaded = load_bundle(bundle, allow_unsigned=True)
     rows = compare_graphs(loaded, build_graphs(other), [_fixture_graph_cases(loaded)])
     bad = {r["graph"] for r in rows if not r["ok"]}
     assert {"text_encoder", "image_encoder", "scorer_image", "segment_0_5", "head_5"} <= bad

@@ -56,8 +56,17 @@ def setup(tmp_path_factory):
     return root, bundle, scenes
 
 
+UNSIGNED_OK = ("plan", "verify", "trace", "bench")
+"""Subcommands that read an (unsigned, test-made) bundle: they get --allow-unsigned (docs/bundle.md)."""
+
+
+def _unsigned(args) -> list[str]:
+    args = [str(a) for a in args]
+    return args + ["--allow-unsigned"] if args and args[0] in UNSIGNED_OK and "--merge" not in args else args
+
+
 def _awam(*args):
-    return subprocess.run([sys.executable, "-m", "awam", *map(str, args)], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "awam", *_unsigned(args)], capture_output=True, text=True, timeout=300)
 
 
 def test_replay_equals_runtime_scene_by_scene(setup):
@@ -71,7 +80,7 @@ def test_replay_equals_runtime_scene_by_scene(setup):
     assert res.returncode == 0, res.stderr
     trace = load_trace(out)
     assert len(trace) == N_SCENES
-    rt = Runtime(load_bundle(bundle), intra_op_threads=1)
+    rt = Runtime(load_bundle(bundle, allow_unsigned=True), intra_op_threads=1)
     qs = np.unique(trace.q)
     # below, at and between the traced Q values (equality is where a wrong tie rule would show), 0 and inf
     etas = [0.0, float(qs[len(qs) // 4]), float(qs[len(qs) // 2]), float(np.nextafter(qs[len(qs) // 2], 0)),

@@ -38,7 +38,7 @@ def bundle_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def runtime(bundle_dir):
-    return Runtime(load_bundle(bundle_dir), intra_op_threads=1)
+    return Runtime(load_bundle(bundle_dir, allow_unsigned=True), intra_op_threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +111,7 @@ def test_bad_arguments(runtime, frame):
 
 
 def test_deterministic_bit_identical_across_runtimes(bundle_dir, runtime, frame):
-    other = Runtime(load_bundle(bundle_dir), intra_op_threads=1)
+    other = Runtime(load_bundle(bundle_dir, allow_unsigned=True), intra_op_threads=1)
     a = runtime.plan(*frame, seed=11, mode="trace")
     b = other.plan(*frame, seed=11, mode="trace")
     c = runtime.plan(*frame, seed=11, mode="trace")
@@ -130,7 +130,7 @@ def test_explicit_noise_equals_seeded_noise(runtime, frame):
 
 
 def test_text_context_cached_per_caption(bundle_dir, frame):
-    rt = Runtime(load_bundle(bundle_dir), intra_op_threads=1)
+    rt = Runtime(load_bundle(bundle_dir, allow_unsigned=True), intra_op_threads=1)
     image, history, command = frame
     first = rt.plan(image, history, command, seed=0, mode="full")
     again = rt.plan(image, history, command, seed=0, mode="full")
@@ -153,7 +153,7 @@ def test_deadline_stops_before_an_exit_predicted_to_overrun(bundle_dir, tmp_path
     stages[f"segment@{exits[2]}"] = 1e6  # the third exit can never fit
     data["latency_profile"] = {"stages_ms": stages}
     write_manifest(root, data)
-    rt = Runtime(load_bundle(root), intra_op_threads=1)
+    rt = Runtime(load_bundle(root, allow_unsigned=True), intra_op_threads=1)
     result = rt.plan(*frame, seed=0, mode="trace", deadline_ms=1e5)
     assert result.deadline_hit and [a.exit for a in result.attempts] == exits[:2]
     assert result.selected_exit in exits[:2]
@@ -162,9 +162,9 @@ def test_deadline_stops_before_an_exit_predicted_to_overrun(bundle_dir, tmp_path
 
 
 def test_fixture_replay_passes_and_catches_a_changed_reference(bundle_dir, tmp_path):
-    report = check_bundle_fixtures(bundle_dir)
+    report = check_bundle_fixtures(bundle_dir, trust={"allow_unsigned": True})
     assert report["ok"], report
-    assert {r["graph"] for r in report["graphs"]} == set(load_bundle(bundle_dir).graphs)
+    assert {r["graph"] for r in report["graphs"]} == set(load_bundle(bundle_dir, allow_unsigned=True).graphs)
     assert {r["mode"] for r in report["plans"]} == {"adaptive", "fixed", "full", "trace"}
     root = str(tmp_path / "bundle")
     shutil.copytree(bundle_dir, root)
@@ -172,7 +172,7 @@ def test_fixture_replay_passes_and_catches_a_changed_reference(bundle_dir, tmp_p
     data = dict(np.load(path, allow_pickle=False))
     data["out/trajectory"] = data["out/trajectory"] + np.float32(1e-3)
     np.savez(path, **data)
-    bad = check_bundle_fixtures(root)
+    bad = check_bundle_fixtures(root, trust={"allow_unsigned": True})
     row = next(r for r in bad["graphs"] if r["graph"] == "head_9")
     assert not bad["ok"] and not row["ok"] and row["max_abs"] == pytest.approx(1e-3, rel=1e-2)
 
@@ -187,7 +187,7 @@ def test_real_tiny_export_plans_in_every_mode(tmp_path, frame):
                            "--out", out], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     del export_cli
-    rt = Runtime(load_bundle(out), intra_op_threads=2)
+    rt = Runtime(load_bundle(out, allow_unsigned=True), intra_op_threads=2)
     trace = rt.plan(*frame, seed=0, mode="trace")
     assert [a.exit for a in trace.attempts] == list(rt.bundle.exits)
     assert all(np.all(np.isfinite(a.trajectory)) for a in trace.attempts)

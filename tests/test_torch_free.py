@@ -58,12 +58,12 @@ def test_runtime_load_and_plan_without_torch(bundle_and_image):
         from runtime.bundle import load_bundle
         from runtime.planner import Runtime, command_one_hot
         from runtime.fixtures_check import check_bundle_fixtures
-        rt = Runtime(load_bundle({root!r}))
+        rt = Runtime(load_bundle({root!r}, allow_unsigned=True))
         history = np.zeros((4, 7), np.float32)
         for mode, kw in (("adaptive", {{}}), ("fixed", {{"exit": 9}}), ("full", {{}}), ("trace", {{}})):
             r = rt.plan(np.zeros((64, 64, 3), np.uint8), history, command_one_hot("right"), seed=0, mode=mode, **kw)
             assert r.trajectory.shape == (8, 3)
-        assert check_bundle_fixtures({root!r})["ok"]
+        assert check_bundle_fixtures({root!r}, trust={{"allow_unsigned": True}})["ok"]
         leaked = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "models", "export"))
         assert not leaked, leaked
         print("TORCH-FREE OK")
@@ -75,7 +75,7 @@ def test_awam_plan_cli_without_torch(bundle_and_image):
     root, image = bundle_and_image
     proc = run_blocked(f"""
         from awam.cli import main
-        raise SystemExit(main(["plan", {root!r}, "--image", {image!r}, "--speed", "5", "--command", "straight",
+        raise SystemExit(main(["plan", {root!r}, "--allow-unsigned", "--image", {image!r}, "--speed", "5", "--command", "straight",
                                "--threads", "1"]))
     """)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -85,7 +85,7 @@ def test_awam_plan_cli_without_torch(bundle_and_image):
         from awam.cli import main
         buffer = io.StringIO()
         with contextlib.redirect_stdout(buffer):
-            rc = main(["plan", {root!r}, "--image", {image!r}, "--speed", "5", "--command", "left", "--json",
+            rc = main(["plan", {root!r}, "--allow-unsigned", "--image", {image!r}, "--speed", "5", "--command", "left", "--json",
                        "--mode", "trace"])
         out = json.loads(buffer.getvalue())
         assert rc == 0 and len(out["attempts"]) == 6 and len(out["trajectory"]) == 8, out
@@ -103,7 +103,7 @@ def test_awam_plan_cli_clear_errors(bundle_and_image, tmp_path):
                           ([str(tmp_path), "--image", image], "bad bundle")):
         proc = run_blocked(f"""
             from awam.cli import main
-            raise SystemExit(main(["plan", *{argv!r}, "--speed", "5", "--command", "straight"]))
+            raise SystemExit(main(["plan", *{argv!r}, "--speed", "5", "--command", "straight", "--allow-unsigned"]))
         """)
         assert proc.returncode == 2 and message in proc.stderr, (argv, proc.stderr[-2000:])
 
@@ -114,6 +114,6 @@ def test_awam_verify_without_checkpoint_without_torch(bundle_and_image):
     root, _ = bundle_and_image
     proc = run_blocked(f"""
         from awam.cli import main
-        raise SystemExit(main(["verify", {root!r}]))
+        raise SystemExit(main(["verify", {root!r}, "--allow-unsigned"]))
     """, timeout=300)
     assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:])
