@@ -47,6 +47,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     score.add_argument("--json", action="store_true", help="print JSON instead of a table")
     score.add_argument("--bench", type=int, metavar="N", default=0,
                        help="also time the evaluator on N perturbed expert candidates and print candidates/s")
+    score.add_argument("--on-error", choices=("stop", "skip"), default="stop",
+                       help="directory: a bad scene stops (default) or is skipped, listed in DIR.skipped.jsonl and "
+                            "the summary (exit status 1 at the end if any was skipped)")
 
 
 def _camera_args(parser: argparse.ArgumentParser) -> None:
@@ -182,15 +185,36 @@ def _score(args) -> int:
         from scenes.progress import progress
         from scenes.summary import summarize
 
+        from calibration.skip_log import SkipLog
+
         names = [n.strip() for n in args.candidates.split(",") if n.strip()]
-        total = len(scene_paths(target))
-        result = summarize(progress(iter_scenes(target), total, "scoring"), names)
+        paths = scene_paths(target)
+        skips = SkipLog(f"{str(target).rstrip('/')}.skipped.jsonl", args.on_error)
+
+        def scenes():
+            for path in paths:
+                with skips.guard(path):
+                    scene = load_scene(path)
+                if not skips.last_failed:
+                    yield scene
+
+        try:
+            result = summarize(progress(scenes(), len(paths), "scoring"), names)
+        finally:
+            skips.close()
+        result["skipped"] = [{"file": f, "reason": r} for f, r in skips.items]
         if args.json:
             print(json.dumps(result, indent=2))
         else:
             print(f"{result['scenes']} scenes; scenarios: " + ", ".join(f"{k} {v}" for k, v in result["scenarios"].items()))
             print("commands: " + ", ".join(f"{k} {v}" for k, v in result["commands"].items()))
             _print_table(list(result["candidates"]), [result["candidates"][n] for n in result["candidates"]], COLUMNS)
+        if skips.items:
+            print(f"awam scenes score: SKIPPED {len(skips.items)} bad scene(s), listed in {skips.side_file}:",
+                  file=sys.stderr)
+            for file, reason in skips.items:
+                print(f"  {file}: {reason}", file=sys.stderr)
+            return 1
         return 0
     scene = load_scene(target)
     trajectories, labels = _candidates(scene, args)
