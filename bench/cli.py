@@ -34,6 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="measure the per-stage latency profile and store it in the bundle instead")
     parser.add_argument("--scenes", default=None, help="scenes for --profile (default: the committed fixtures)")
     parser.add_argument("--key", metavar="PRIVATE", help="--profile: re-sign the edited manifest with this key")
+    parser.add_argument("--soak", type=int, metavar="N", default=None,
+                        help="instead: plan N frames printing RSS, then N repeats of one frame (bench/soak.py)")
     from runtime.trust_cli import add_trust_arguments
 
     add_trust_arguments(parser)
@@ -152,8 +154,24 @@ def _profile(args) -> int:
     return 0
 
 
+def _soak(args) -> int:
+    from bench.soak import run_soak
+    from runtime.bundle import load_bundle
+    from runtime.trust_cli import trust_kwargs
+
+    if args.soak < 1:
+        raise ValueError(f"--soak must be >= 1, got {args.soak}")
+    rep = run_soak(load_bundle(args.bundle, **trust_kwargs(args, "awam bench")), args.soak, args.threads)
+    print(f"soak {rep['frames']} frames in {rep['seconds']:.0f} s: RSS {rep['rss_start_mb']:.1f} MB (first 10%) -> "
+          f"{rep['rss_end_mb']:.1f} MB, growth {rep['growth_mb']:+.2f} MB ({rep['growth_pct']:+.2f}%); "
+          f"{rep['frames']} repeated plans of one frame: {rep['repeat_mismatches']} differ")
+    return 0 if rep["repeat_mismatches"] == 0 else 1
+
+
 def run(args) -> int:
     try:
+        if args.soak is not None:
+            return _soak(args)
         return _profile(args) if args.profile else _bench(args)
     except ValueError as exc:  # BundleError, ModelSourceError, bad options are ValueErrors with a message
         print(f"awam bench: {exc}", file=sys.stderr)
