@@ -25,3 +25,7 @@ def test_demo_runs_end_to_end_and_every_plan_equals_the_replay(tmp_path):
     assert manifest["latency_profile"]["source"]["scene_count"] == n_scenes
     calibration = json.loads((out / "calibration.json").read_text())
     assert calibration["choice"]["latency_ms"] <= manifest["eta"]["provenance"]["budget_ms"] + 1e-9
+    # the demo signs with a throwaway key in its out dir and trusts only that key (issue 14)
+    from runtime.bundle import load_bundle
+
+    assert load_bundle(out / "bundle", trusted_keys=[out / "keys" / "demo.pub"]).trust.verified

@@ -272,7 +272,7 @@ def test_compare_plan_tolerances_and_routing_rule():
 def test_verify_without_checkpoint_uses_no_torch(bundle):
     code = ("import sys; sys.modules['torch'] = None\n"
             "from awam.cli import main\n"
-            f"rc = main(['verify', {str(bundle)!r}, '--json'])\n"
+            f"rc = main(['verify', {str(bundle)!r}, '--json', '--allow-unsigned'])\n"
             "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None], 'torch imported'\n"
             "sys.exit(rc)")
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
