@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 from models.awam import AdaptiveWAM
@@ -140,6 +141,43 @@ def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None,
                          head_noise_steps=torch.stack(rows["ns"]), noise_seed=np.asarray(rows["seed"], np.int64))
 
 
+FEATURE_CACHE_FORMAT = "adaptive-wam-scene-features"
+
+
+def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progress: Callable | None = None,
+                          base: str = DEFAULT_BASE) -> SceneFeatures:
+    """`scene_features`, read from / written to the safetensors file `cache` when given. The cache is keyed by
+    the base spec and the ordered scene ids (metadata); a mismatching or unreadable file is recomputed and
+    overwritten, never trusted. Saves the frozen pass when a stage is rerun or resumed."""
+    import json
+    import os
+    from pathlib import Path
+
+    from safetensors.torch import load_file, save_file
+
+    key = {"format": FEATURE_CACHE_FORMAT, "base": base, "scene_ids": json.dumps([s.scene_id for s in scenes])}
+    if cache and Path(cache).is_file():
+        try:
+            from safetensors import safe_open
+            with safe_open(cache, framework="pt") as f:
+                meta = f.metadata() or {}
+            if all(meta.get(k) == v for k, v in key.items()):
+                t = load_file(cache)
+                return SceneFeatures(noise_seed=t.pop("noise_seed").numpy(), **t)
+        except Exception:  # noqa: BLE001  a torn or foreign file: recompute
+            pass
+    feats = scene_features(model, scenes, progress)
+    if cache:
+        tensors = {f.name: getattr(feats, f.name).contiguous() for f in dataclasses.fields(SceneFeatures)
+                   if f.name != "noise_seed"}
+        tensors["noise_seed"] = torch.from_numpy(feats.noise_seed)
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache + ".partial"
+        save_file(tensors, tmp, metadata=key)
+        os.replace(tmp, cache)
+    return feats
+
+
 def slim(scene):
     """The scene without its future camera frames (the evaluator never reads them; saves ~0.8 MB each)."""
     return dataclasses.replace(scene, future_camera=scene.future_camera[:0])
@@ -218,23 +256,60 @@ class StepLog:
     scorer_loss: float | None
 
 
+class ActorObjective(nn.Module):
+    """The heads' imitation loss as one module, so DistributedDataParallel can wrap it (its forward is the
+    call DDP hooks). forward(h [B, E, L, D], ego_status [B, 8], history [B, 12], expert [B, 8, 3],
+    t int64 [E, B], noise [E, B, 8, 3]) -> per-exit eps MSE [E]."""
+
+    def __init__(self, heads: nn.ModuleList):
+        super().__init__()
+        self.heads = heads
+
+    def forward(self, h, ego_status, history, expert, t, noise) -> torch.Tensor:
+        return torch.stack([head.training_loss(h[:, i], ego_status, history, expert, t[i], noise[i])
+                            for i, head in enumerate(self.heads)])
+
+
+class ScorerObjective(nn.Module):
+    """Soft-label BCE-with-logits of the scorer's trajectory part on detached candidates (DDP-wrappable)."""
+
+    def __init__(self, scorer: nn.Module):
+        super().__init__()
+        self.scorer = scorer
+
+    def forward(self, feature, traj, target) -> torch.Tensor:
+        logits = self.scorer.score_logits(feature, traj[:, None])[:, 0]
+        return F.binary_cross_entropy_with_logits(logits, target)
+
+
+def draw_actor_noise(model: AdaptiveWAM, b: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(t int64 [E, b], noise [E, b, 8, 3]): per exit, t ~ U{0..train_steps-1} then the eps target."""
+    cfg = model.cfg.head
+    ts, noises = [], []
+    for _ in model.heads:
+        ts.append(torch.randint(0, cfg.train_steps, (b,), generator=gen))
+        noises.append(torch.randn(b, cfg.horizon, cfg.action_dim, generator=gen))
+    return torch.stack(ts), torch.stack(noises)
+
+
 def actor_loss(model: AdaptiveWAM, feats: SceneFeatures, idx: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """[E] per-exit eps MSE on a batch of scenes; t and noise drawn from gen."""
-    b = len(idx)
-    cfg = model.cfg.head
-    losses = []
-    for i, head in enumerate(model.heads):
-        t = torch.randint(0, cfg.train_steps, (b,), generator=gen)
-        noise = torch.randn(b, cfg.horizon, cfg.action_dim, generator=gen)
-        losses.append(head.training_loss(feats.exit_hidden[idx, i], feats.ego_status[idx], feats.history[idx],
-                                         feats.expert[idx], t, noise))
-    return torch.stack(losses)
+    t, noise = draw_actor_noise(model, len(idx), gen)
+    return ActorObjective(model.heads)(feats.exit_hidden[idx], feats.ego_status[idx], feats.history[idx],
+                                       feats.expert[idx], t, noise)
 
 
 def scorer_loss(model: AdaptiveWAM, feats: SceneFeatures, pool: tuple, idx: torch.Tensor) -> torch.Tensor:
     scene, traj, target = (t[idx] for t in pool)
-    logits = model.scorer.score_logits(feats.scorer_feature[scene], traj[:, None])[:, 0]
-    return F.binary_cross_entropy_with_logits(logits, target)
+    return ScorerObjective(model.scorer)(feats.scorer_feature[scene], traj, target)
+
+
+def world() -> tuple[int, int]:
+    """(world size, rank) of the initialised torch.distributed group, (1, 0) without one."""
+    import torch.distributed as dist
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size(), dist.get_rank()
+    return 1, 0
 
 
 def grow_pool(model, feats, scenes, pool: ScorerPool, gen: torch.Generator, n_scenes: int) -> None:
@@ -250,7 +325,18 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
           on_step: Callable[[StepLog], None] | None = None, on_phase: Callable[[str], None] | None = None,
           progress: Callable | None = None) -> list[StepLog]:
     """Train the heads and the scorer's trajectory part in place (alternating updates); returns the log
-    (one entry every 50 steps and the last). scenes[i] is the Scene of feats row i (for the evaluator)."""
+    (one entry every 50 steps and the last). scenes[i] is the Scene of feats row i (for the evaluator).
+
+    Under an initialised torch.distributed group (torchrun) every rank holds all features and draws the same
+    global batch, scene indices and noise from the same generator; rank r trains on rows r, r + W, ...
+    through DistributedDataParallel, which averages the gradients, so W processes take the steps one
+    process takes on the whole batch (batch and scorer_batch must divide by W). The scorer pool is built
+    identically on every rank (same weights after every all-reduce, same generator)."""
+    n_ranks, rank = world()
+    for name in ("batch", "scorer_batch"):
+        if getattr(tc, name) % n_ranks:
+            raise ValueError(f"{name} {getattr(tc, name)} does not divide by the world size {n_ranks}")
+    rows = slice(rank, None, n_ranks)
     torch.manual_seed(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
@@ -260,6 +346,19 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
     scorer_params = [p for n, p in model.scorer.named_parameters() if not n.startswith("encoder.")]
     opt_actor = torch.optim.AdamW(head_params, lr=tc.lr, weight_decay=tc.weight_decay)
     opt_scorer = torch.optim.AdamW(scorer_params, lr=tc.scorer_lr, weight_decay=tc.weight_decay)
+    actor, scorer = ActorObjective(model.heads), ScorerObjective(model.scorer)
+    if n_ranks > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        actor, scorer = DDP(actor), DDP(scorer)
+
+    def scorer_step(pool_t) -> torch.Tensor:
+        sidx = torch.randint(0, len(pool_t[0]), (tc.scorer_batch,), generator=gen)[rows]
+        scene, traj, target = (t[sidx] for t in pool_t)
+        s_loss = scorer(feats.scorer_feature[scene], traj, target)
+        opt_scorer.zero_grad(set_to_none=True)
+        s_loss.backward()
+        opt_scorer.step()
+        return _mean_over_ranks(s_loss.detach(), n_ranks)
 
     def lr_at(step: int) -> float:
         warm = min(1.0, (step + 1) / 100)
@@ -282,16 +381,14 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         for group in opt_actor.param_groups:
             group["lr"] = lr_at(step)
         idx = torch.randint(0, n, (tc.batch,), generator=gen)
-        losses = actor_loss(model, feats, idx, gen)
+        t, noise = draw_actor_noise(model, tc.batch, gen)
+        idx, t, noise = idx[rows], t[:, rows], noise[:, rows]
+        losses = actor(feats.exit_hidden[idx], feats.ego_status[idx], feats.history[idx], feats.expert[idx], t, noise)
         opt_actor.zero_grad(set_to_none=True)
         losses.sum().backward()
         opt_actor.step()
-
-        sidx = torch.randint(0, len(pool_t[0]), (tc.scorer_batch,), generator=gen)
-        s_loss = scorer_loss(model, feats, pool_t, sidx)
-        opt_scorer.zero_grad(set_to_none=True)
-        s_loss.backward()
-        opt_scorer.step()
+        losses = _mean_over_ranks(losses.detach(), n_ranks)
+        s_loss = scorer_step(pool_t)
 
         if step % 50 == 0 or step == tc.steps - 1:
             entry = StepLog(step, float(losses.sum().detach()), [float(v) for v in losses.detach()], float(s_loss.detach()))
@@ -304,11 +401,7 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
             pool_t = pool.tensors()
             model.train()
     for _ in range(tc.final_scorer_steps):
-        sidx = torch.randint(0, len(pool_t[0]), (tc.scorer_batch,), generator=gen)
-        s_loss = scorer_loss(model, feats, pool_t, sidx)
-        opt_scorer.zero_grad(set_to_none=True)
-        s_loss.backward()
-        opt_scorer.step()
+        s_loss = scorer_step(pool_t)
     if tc.final_scorer_steps:
         log.append(StepLog(tc.steps + tc.final_scorer_steps, log[-1].actor_loss if log else float("nan"),
                            log[-1].exit_losses if log else [], float(s_loss.detach())))
@@ -318,59 +411,107 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
     return log
 
 
+def _mean_over_ranks(value: torch.Tensor, n_ranks: int) -> torch.Tensor:
+    """The mean of a detached value over all ranks (the loss of the whole global batch), for the log."""
+    if n_ranks > 1:
+        import torch.distributed as dist
+        value = value.clone()
+        dist.all_reduce(value)
+        value /= n_ranks
+    return value
+
+
 # --------------------------------------------------------------------------------------------------------
 # Validation
 # --------------------------------------------------------------------------------------------------------
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
     """Spearman rank correlation with average ranks for ties (nan when either side is constant)."""
-    def ranks(x):
-        x = np.asarray(x, np.float64)
-        order = np.argsort(x, kind="stable")
-        r = np.empty(len(x))
-        r[order] = np.arange(len(x), dtype=np.float64)
-        for value in np.unique(x):
-            tie = x == value
-            if tie.sum() > 1:
-                r[tie] = r[tie].mean()
-        return r
-    ra, rb = ranks(a), ranks(b)
+    ra, rb = _ranks(a), _ranks(b)
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """ROC AUC of `score` for the boolean `positive` (Mann-Whitney with average ranks; nan if one class)."""
+    positive = np.asarray(positive, bool)
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    r = _ranks(score)
+    return float((r[positive].sum() - n_pos * (n_pos - 1) / 2) / (n_pos * n_neg))
+
+
+def _ranks(x) -> np.ndarray:
+    """0-based ranks with average ranks for ties."""
+    x = np.asarray(x, np.float64)
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(len(x), dtype=np.float64)
+    for value in np.unique(x):
+        tie = x == value
+        if tie.sum() > 1:
+            r[tie] = r[tie].mean()
+    return r
+
+
+def scorer_diagnostics(pred: np.ndarray, true: np.ndarray) -> dict:
+    """Per component (COMPONENTS order) of predicted probabilities pred [M, 6] against evaluator labels true
+    [M, 6]: Brier score mean (p - y)^2, the AUC of p for the label y == 1 (nan where every label is 1 or
+    none is), and the share of labels equal to 1."""
+    out = {}
+    for j, name in enumerate(COMPONENTS):
+        p, y = pred[:, j].astype(np.float64), true[:, j].astype(np.float64)
+        out[name] = {"brier": float(((p - y) ** 2).mean()), "auc": auc(p, y >= 1.0), "label_one": float((y >= 1.0).mean())}
+    return out
+
+
 @torch.no_grad()
-def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes) -> dict:
+def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes, baselines: dict[str, np.ndarray] | None = None) -> dict:
     """Val metrics (PDM scores x 100). Per exit: mean true score of the head trajectory (plan noise, DDIM
-    eta from the config), its mean Q; the expert and constant velocity; trace selection (argmax Q, earliest
-    on ties) and the oracle best exit; Spearman of Q vs true score over all (scene, exit) pairs."""
-    from scenes.candidates import constant_velocity
+    eta from the config), its mean Q, the Q-vs-score Spearman and the scorer diagnostics on that exit's
+    trajectories; the expert, constant velocity, hard brake and any `baselines` (name -> trajectories
+    [N, 8, 3], e.g. the ego-status MLP) on the same scenes; trace selection (argmax Q, earliest on ties) and
+    the oracle best exit; Spearman of Q vs true score over all (scene, exit) pairs."""
+    from scenes.candidates import constant_velocity, hard_brake
 
     model.eval()
     exits = list(model.cfg.exits)
+    baselines = dict(baselines or {})
     trajs = sample_exits(model, feats, torch.arange(len(feats)))
     comps_pred = model.scorer.components(feats.scorer_feature, trajs)  # [N, E, 6]
     q = q_value(comps_pred, model.cfg.gamma).numpy()
-    true = np.zeros((len(feats), len(exits)))
-    expert, cv = np.zeros(len(feats)), np.zeros(len(feats))
+    n = len(feats)
+    true = np.zeros((n, len(exits)))
+    comps_true = np.zeros((n, len(exits), len(COMPONENTS)), np.float32)
+    refs = {"expert": np.zeros(n), "constant_velocity": np.zeros(n), "hard_brake": np.zeros(n)}
+    refs.update({name: np.zeros(n) for name in baselines})
     for i, scene in enumerate(scenes):
-        cand = np.concatenate([trajs[i].numpy(), scene.expert_trajectory[None].astype(np.float32),
-                               constant_velocity(scene)[None]])
-        _, score = evaluate_components(scene, cand)
-        true[i], expert[i], cv[i] = score[:len(exits)], score[-2], score[-1]
+        extra = [scene.expert_trajectory.astype(np.float32), constant_velocity(scene), hard_brake(scene)]
+        extra += [np.asarray(baselines[name][i], np.float32) for name in baselines]
+        cand = np.concatenate([trajs[i].numpy(), np.stack(extra)])
+        comps, score = evaluate_components(scene, cand)
+        true[i], comps_true[i] = score[:len(exits)], comps[:len(exits)]
+        for k, name in enumerate(refs):
+            refs[name][i] = score[len(exits) + k]
     pick = np.argmax(q, axis=1)  # first maximum: earliest exit on ties
+    pred_np = comps_pred.numpy()
     rows = {f"exit {l}": {"score": 100 * float(true[:, j].mean()), "q_mean": float(q[:, j].mean()),
-                          "q_spearman": spearman(q[:, j], true[:, j])} for j, l in enumerate(exits)}
+                          "q_spearman": spearman(q[:, j], true[:, j]),
+                          "scorer": scorer_diagnostics(pred_np[:, j], comps_true[:, j])}
+            for j, l in enumerate(exits)}
     return {
-        "scenes": len(feats),
+        "scenes": n,
         "per_exit": rows,
-        "expert": 100 * float(expert.mean()),
-        "constant_velocity": 100 * float(cv.mean()),
-        "best_q_exit": 100 * float(true[np.arange(len(feats)), pick].mean()),
+        **{name: 100 * float(v.mean()) for name, v in refs.items()},
+        "baselines": ["expert", "constant_velocity", "hard_brake", *baselines],
+        "best_fixed_exit": max(rows, key=lambda k: rows[k]["score"]),
+        "best_q_exit": 100 * float(true[np.arange(n), pick].mean()),
         "best_q_exit_histogram": {str(l): int((pick == j).sum()) for j, l in enumerate(exits)},
         "oracle_exit": 100 * float(true.max(axis=1).mean()),
         "q_spearman_all": spearman(q.reshape(-1), true.reshape(-1)),
+        "scorer_all": scorer_diagnostics(pred_np.reshape(-1, len(COMPONENTS)), comps_true.reshape(-1, len(COMPONENTS))),
         "q_range": [float(q.min()), float(q.max())],
         "components": list(COMPONENTS),
     }
@@ -380,12 +521,15 @@ def format_metrics(metrics: dict) -> str:
     lines = [f"val scenes: {metrics['scenes']}", f"{'trajectory':<22}{'PDM':>8}{'mean Q':>9}{'Spearman':>10}"]
     for name, row in metrics["per_exit"].items():
         lines.append(f"{name:<22}{row['score']:>8.2f}{row['q_mean']:>9.2f}{row['q_spearman']:>10.3f}")
-    lines.append(f"{'expert':<22}{metrics['expert']:>8.2f}")
-    lines.append(f"{'constant velocity':<22}{metrics['constant_velocity']:>8.2f}")
+    for name in metrics.get("baselines", ["expert", "constant_velocity"]):
+        lines.append(f"{name.replace('_', ' '):<22}{metrics[name]:>8.2f}")
     lines.append(f"{'best-Q exit (trace)':<22}{metrics['best_q_exit']:>8.2f}   picks {metrics['best_q_exit_histogram']}")
     lines.append(f"{'oracle exit':<22}{metrics['oracle_exit']:>8.2f}")
     lines.append(f"Q vs score Spearman (all scene x exit pairs): {metrics['q_spearman_all']:.3f}; "
                  f"Q range {metrics['q_range'][0]:.1f} .. {metrics['q_range'][1]:.1f}")
+    if "scorer_all" in metrics:
+        lines.append("scorer (all exits): " + ", ".join(
+            f"{k} AUC {v['auc']:.2f} Brier {v['brier']:.3f}" for k, v in metrics["scorer_all"].items()))
     return "\n".join(lines)
 
 

@@ -1,12 +1,17 @@
 """`awam train`: train the heads and the scorer's trajectory part on a frozen seeded base, write an overlay
 checkpoint (models.checkpoint) and a JSON training record beside it.
 
+--stage heads (default) is that imitation stage; --stage grpo refines the heads of --init with planner-only
+GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone. The heads
+and grpo stages also train the ego-status MLP on the same scenes and report it in the same val table.
+
 torch is imported only inside run(), never at module level.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -18,18 +23,30 @@ example:
   awam scenes generate --n 1500 --split train --seed 0 --out /tmp/awam_train --workers 2
   awam scenes generate --n 300 --split val --seed 0 --out /tmp/awam_val --workers 2
   awam train --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/tiny.safetensors --steps 3000
+  awam train --stage grpo --init /tmp/tiny.safetensors --scenes /tmp/awam_train --val /tmp/awam_val \
+      --out /tmp/tiny-rl.safetensors --steps 200
 """
+
+STAGES = ("heads", "grpo", "ego-mlp")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
+    parser.add_argument("--stage", choices=STAGES, default="heads",
+                        help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline")
+    parser.add_argument("--init", metavar="CKPT", default=None, help="grpo: the imitation checkpoint to refine")
+    parser.add_argument("--feature-cache", metavar="DIR", default=None,
+                        help="keep the frozen per-scene features here (reused when the scenes match)")
+    parser.add_argument("--val-from", type=int, default=0, metavar="I",
+                        help="skip the first I validation scenes (a held-out slice after model selection)")
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
     parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates (default: 3000)")
     parser.add_argument("--batch", type=int, default=64, help="actor batch (default: 64)")
-    parser.add_argument("--lr", type=float, default=5e-4, help="peak head learning rate (default: 5e-4)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     parser.add_argument("--max-scenes", type=int, default=None, metavar="N", help="use the first N training scenes")
     parser.add_argument("--max-val", type=int, default=None, metavar="N", help="use the first N validation scenes")
@@ -38,16 +55,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--head-sample-scenes", type=int, default=400, metavar="N",
                         help="training scenes sampled at each of those times (default: 400)")
     parser.add_argument("--final-scorer-steps", type=int, default=300, help="scorer-only steps at the end")
+    parser.add_argument("--ego-mlp-steps", type=int, default=3000, metavar="N",
+                        help="updates of the ego-status MLP baseline (default: 3000)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
 
 
 def _check(args) -> None:
-    for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes"):
+    for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.final_scorer_steps < 0 or args.seed < 0 or not args.lr > 0:
+    if args.stage == "grpo" and not args.init:
+        raise ValueError("--stage grpo needs --init CKPT (the imitation checkpoint)")
+    if args.val_from < 0:
+        raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
+    if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
     for name in ("max_scenes", "max_val"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
@@ -58,12 +81,12 @@ def _check(args) -> None:
         raise ValueError(f"--out {args.out}: is a directory")
 
 
-def _load(directory: str, limit: int | None, label: str):
+def _load(directory: str, limit: int | None, label: str, skip: int = 0):
     from models.train import slim
     from scenes.io import load_scene, scene_paths
     from scenes.progress import progress
 
-    paths = scene_paths(directory)[:limit]
+    paths = scene_paths(directory)[skip:][:limit]
     if not paths:
         raise ValueError(f"{directory}: no scene files")
     return [slim(load_scene(p)) for p in progress(paths, len(paths), f"load {label}")]
@@ -75,21 +98,30 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
+    import dataclasses
     import datetime
     import time
 
     import torch
 
     from models.checkpoint import parse_random_init, random_init_model, save_overlay_checkpoint
-    from models.train import DEFAULT_BASE, TrainConfig, format_metrics, scene_features, train, trainable_keys, validate
+    from models.train import (DEFAULT_BASE, StepLog, TrainConfig, cached_scene_features, format_metrics, train,
+                              trainable_keys, validate)
     from scenes.io import SceneFileError
     from scenes.progress import progress
 
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
+    n_ranks = int(os.environ.get("WORLD_SIZE", "1"))  # set by torchrun
+    if n_ranks > 1:
+        if args.stage != "heads":
+            print(f"awam train: --stage {args.stage} runs in one process (WORLD_SIZE is {n_ranks})", file=sys.stderr)
+            return 2
+        import torch.distributed as dist
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     try:
         train_scenes = _load(args.scenes, args.max_scenes, "train")
-        val_scenes = _load(args.val, args.max_val, "val")
+        val_scenes = _load(args.val, args.max_val, "val", args.val_from)
     except (SceneFileError, ValueError) as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
@@ -98,14 +130,45 @@ def run(args) -> int:
         print(f"awam train: {len(overlap)} scene(s) are in both --scenes and --val, e.g. {sorted(overlap)[0]}",
               file=sys.stderr)
         return 2
-    model = random_init_model(*parse_random_init(DEFAULT_BASE))
-    train_feats = scene_features(model, train_scenes, progress)
-    val_feats = scene_features(model, val_scenes, progress)
-    tc = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                     head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
-                     final_scorer_steps=args.final_scorer_steps)
-    log = train(model, train_feats, train_scenes, tc, progress=progress)
-    metrics = validate(model, val_feats, val_scenes)
+    from models.ego_mlp import EgoMLPConfig, ego_inputs, predict, train_ego_mlp
+
+    ego_cfg = EgoMLPConfig(seed=args.seed, steps=args.ego_mlp_steps)
+    ego_mlp = train_ego_mlp(*ego_inputs(train_scenes), ego_cfg)
+    baselines = {"ego_status_mlp": predict(ego_mlp, val_scenes)}
+    if args.stage == "ego-mlp":
+        return _run_ego_mlp(args, ego_mlp, ego_cfg, train_scenes, val_scenes, baselines, start)
+    if args.stage == "grpo":
+        from models.checkpoint import CheckpointError, load_checkpoint
+        try:
+            model = load_checkpoint(args.init)
+        except CheckpointError as exc:
+            print(f"awam train: {exc}", file=sys.stderr)
+            return 2
+    else:
+        model = random_init_model(*parse_random_init(DEFAULT_BASE))
+    cache = (lambda name: str(Path(args.feature_cache) / f"{name}.safetensors")) if args.feature_cache else (lambda name: None)
+    train_feats = cached_scene_features(model, train_scenes, cache("train"), progress)
+    val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress)
+    if args.stage == "grpo":
+        from models.grpo import GRPOConfig, train_grpo
+        before = validate(model, val_feats, val_scenes, baselines)
+        print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
+        tc = GRPOConfig(steps=args.steps, seed=args.seed, **({"lr": args.lr} if args.lr else {}))
+        glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress)
+        log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
+    else:
+        before = None
+        tc = TrainConfig(steps=args.steps, batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                         head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
+                         final_scorer_steps=args.final_scorer_steps)
+        log = train(model, train_feats, train_scenes, tc, progress=progress)
+    if n_ranks > 1:
+        import torch.distributed as dist
+        rank = dist.get_rank()
+        dist.destroy_process_group()
+        if rank != 0:  # every rank holds the same weights; rank 0 validates and writes
+            return 0
+    metrics = validate(model, val_feats, val_scenes, baselines)
     out = save_overlay_checkpoint(model, DEFAULT_BASE, trainable_keys(model), args.out)
     record = {
         "command": "awam train " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["train"] else " ".join(sys.argv),
@@ -113,13 +176,19 @@ def run(args) -> int:
         "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes),
                          "seeds": sorted({int(s.meta.get("base_seed", -1)) for s in train_scenes} - {-1}),
                          "split": sorted({s.split for s in train_scenes})},
-        "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "split": sorted({s.split for s in val_scenes})},
-        "train_config": tc.__dict__,
+        "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from,
+                       "split": sorted({s.split for s in val_scenes})},
+        "stage": args.stage,
+        "init": args.init,
+        "train_config": dataclasses.asdict(tc),
+        "ego_mlp_config": dataclasses.asdict(ego_cfg),
         "threads": args.threads,
+        "world_size": n_ranks,
         "torch": torch.__version__,
         "loss_log": [{"step": e.step, "actor": round(e.actor_loss, 5), "exits": [round(v, 5) for v in e.exit_losses],
                       "scorer": None if e.scorer_loss is None else round(e.scorer_loss, 5)} for e in log],
         "val_metrics": metrics,
+        **({"val_metrics_before_grpo": before} if before is not None else {}),
         "seconds": round(time.perf_counter() - start, 1),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "checkpoint_bytes": out.stat().st_size,
@@ -128,7 +197,42 @@ def run(args) -> int:
     record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     print(format_metrics(metrics))
     first, last = log[0], log[-1]
-    print(f"\nactor loss {first.actor_loss:.4f} -> {last.actor_loss:.4f} (sum of {len(last.exit_losses)} exits), "
-          f"scorer BCE {first.scorer_loss:.4f} -> {last.scorer_loss:.4f}; {record['seconds']:.0f} s")
+    if args.stage == "grpo":
+        print(f"\nGRPO loss {first.actor_loss:.4f} -> {last.actor_loss:.4f}; {record['seconds']:.0f} s")
+    else:
+        print(f"\nactor loss {first.actor_loss:.4f} -> {last.actor_loss:.4f} (sum of {len(last.exit_losses)} exits), "
+              f"scorer BCE {first.scorer_loss:.4f} -> {last.scorer_loss:.4f}; {record['seconds']:.0f} s")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {record_path}")
+    return 0
+
+
+def _run_ego_mlp(args, ego_mlp, ego_cfg, train_scenes, val_scenes, baselines, start) -> int:
+    """--stage ego-mlp: write the baseline (safetensors) and its val table next to the expert, constant
+    velocity and hard brake, all scored by the evaluator on the same scenes."""
+    import dataclasses
+    import time
+
+    import numpy as np
+
+    from models.ego_mlp import save_ego_mlp
+    from models.train import evaluate_components
+    from scenes.candidates import constant_velocity, hard_brake
+
+    names = ["ego_status_mlp", "expert", "constant_velocity", "hard_brake"]
+    scores = np.zeros((len(val_scenes), len(names)))
+    for i, scene in enumerate(val_scenes):
+        cand = np.stack([baselines["ego_status_mlp"][i], scene.expert_trajectory.astype(np.float32),
+                         constant_velocity(scene), hard_brake(scene)])
+        scores[i] = evaluate_components(scene, cand)[1]
+    table = {name: 100 * float(scores[:, j].mean()) for j, name in enumerate(names)}
+    out = save_ego_mlp(ego_mlp, args.out)
+    record = {"stage": "ego-mlp", "command": "awam train " + " ".join(sys.argv[2:]), "config": dataclasses.asdict(ego_cfg),
+              "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
+              "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
+              "val_pdm": table, "seconds": round(time.perf_counter() - start, 1)}
+    record_path = Path(args.record) if args.record else out.with_suffix(".json")
+    record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+    for name, value in table.items():
+        print(f"{name.replace('_', ' '):<22}{value:>8.2f}")
+    print(f"wrote {out} and {record_path}")
     return 0
