@@ -66,11 +66,14 @@ def reward(components: np.ndarray) -> np.ndarray:
     return nc * dac * weighted / sum(w.values())
 
 
-def group_advantages(rewards: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
-    """rewards [B, G] -> (r - mean) / (std + eps) per row (population std, as torch.std(unbiased=False))."""
-    mean = rewards.mean(dim=1, keepdim=True)
-    std = rewards.std(dim=1, unbiased=False, keepdim=True)
-    return (rewards - mean) / (std + eps)
+def group_advantages(rewards: torch.Tensor, eps: float = 1e-8, flat: float = 1e-6) -> torch.Tensor:
+    """rewards [B, G] -> (r - mean) / (std + eps) per row (population std), in float64. A group whose rewards
+    are all equal (std < flat) gets advantage 0: in float32 the mean of eight equal rewards is off by an
+    ulp, and dividing that by 1e-8 would turn a no-information group into a +-0.9 advantage."""
+    r = rewards.double()
+    centred = r - r.mean(dim=1, keepdim=True)
+    std = r.std(dim=1, unbiased=False, keepdim=True)
+    return torch.where(std < flat, torch.zeros_like(r), centred / (std + eps)).to(rewards.dtype)
 
 
 def rollout_steps(head: TrajectoryHead, eta: float) -> tuple[DDIMStep, ...]:
@@ -133,7 +136,7 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
     w = step_weights(len(steps), gc.gamma)
     policy = -(logp * w * adv[:, None]).mean()
     bc = -chain_log_prob(head, h, ego_status, history, ref_chain, steps).mean()
-    return policy + gc.bc_weight * bc, {"reward": float(rewards.mean()), "policy": float(policy), "bc": float(bc)}
+    return policy + gc.bc_weight * bc, {"reward": float(rewards.mean()), "policy": float(policy.detach()), "bc": float(bc.detach())}
 
 
 def actor_parameters(head: TrajectoryHead) -> list[torch.nn.Parameter]:
