@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.cli", "write an ONNX bundle from a checkpoint or a random-init preset"),
     "verify": ("export.verify_cli", "check a bundle against PyTorch, or against its own fixtures"),
     "plan": ("runtime.cli", "plan one frame with a bundle (onnxruntime only)"),
+    "preoptimize": ("runtime.preoptimize_cli", "save onnxruntime-optimized graphs in a bundle (fast cold start)"),
     "trace": ("calibration.trace_cli", "run every exit on a scene set and record traces"),
     "calibrate": ("calibration.cli", "select eta for a latency budget from traces"),
     "bench": ("bench.cli", "measure latency and cost side by side"),

@@ -235,10 +235,14 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     (fixtures / "index.json").write_text(json.dumps(index, indent=1) + "\n", encoding="utf-8")
     summary.fixture_plans = len(index["plans"])
 
-    _progress(progress_stream, done, total, "validating with runtime.bundle", start)
+    _progress(progress_stream, done, total, "saving onnxruntime-optimized graphs", start)
     from runtime.bundle import load_bundle
+    from runtime.optimized import save_optimized_graphs
 
-    load_bundle(root)
+    save_optimized_graphs(root)  # sessions then load without graph optimisation (cold start)
+    _progress(progress_stream, done, total, "validating with runtime.bundle", start)
+
+    summary.manifest_sha256 = load_bundle(root).manifest_sha256
     _progress(progress_stream, total, total, "done", start)
     summary.seconds = time.monotonic() - start
     return summary

@@ -88,6 +88,8 @@ class Bundle:
     exits: tuple[int, ...]
     eta: float
     graphs: Mapping[str, GraphSpec]
+    optimized: Mapping[str, GraphSpec] | None = None
+    """onnxruntime-optimized copies of `graphs` (runtime.optimized), validated like them; None when absent."""
 
     def config(self) -> dict:
         return json.loads(json.dumps(_thaw(self.manifest["model"]["config"])))
@@ -173,8 +175,9 @@ def _compare_io(rel: str, side: str, declared: list[dict], actual: list[dict]) -
             raise BundleError(f"{rel}: {side[:-1]} '{name}' shape {got['shape']} != manifest {spec['shape']}")
 
 
-def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int) -> GraphSpec:
-    where = f"graphs.{name}"
+def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int, where: str | None = None,
+                allowed_domains: frozenset = frozenset()) -> GraphSpec:
+    where = where or f"graphs.{name}"
     graph_file, raw = _verified_file(root, spec["file"], spec["sha256"], spec["size"], where, keep_bytes=True)
     rel = graph_file.rel
     if not rel.endswith(".onnx"):
@@ -205,7 +208,7 @@ def _load_graph(root: str, name: str, kind: str, spec: dict, opset: int) -> Grap
         if end > ext.size or (ref.length is None and ref.offset > ext.size):
             raise BundleError(f"{rel}: tensor '{ref.tensor}' reads bytes {ref.offset}..{end} of {ext.rel}, "
                               f"which has {ext.size}")
-    domains = non_standard_domains(model)
+    domains = [d for d in non_standard_domains(model) if d not in allowed_domains]
     if domains:
         raise BundleError(f"{rel}: non-standard operator domains {domains} (custom ops are not allowed)")
     model_opset = default_opset(model)
@@ -233,8 +236,11 @@ def _check_shapes(graphs: dict[str, GraphSpec], exits: tuple[int, ...]) -> None:
                                   f"prologue's hidden is {hidden.dtype}{list(hidden.shape)}")
 
 
-def load_bundle(path: str | os.PathLike) -> Bundle:
-    """Validate the bundle at `path` completely and describe it; raises BundleError on any problem."""
+def load_bundle(path: str | os.PathLike, with_optimized: bool = True) -> Bundle:
+    """Validate the bundle at `path` completely and describe it; raises BundleError on any problem.
+
+    with_optimized=False skips the optimized graphs' files (Bundle.optimized is None), for the tool that
+    rebuilds them."""
     root = os.path.realpath(os.fspath(path))
     if not os.path.isdir(root):
         raise BundleError(f"{path}: not a bundle directory (does not exist or is not a directory)")
@@ -260,5 +266,27 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
     kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
+    optimized = _load_optimized(root, data, kinds) if with_optimized and data.get("optimized") else None
     return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,
-                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs))
+                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs),
+                  optimized=None if optimized is None else MappingProxyType(optimized))
+
+
+# Operator domains of onnxruntime's own fused kernels, which its optimizer writes into saved graphs; they
+# are built into onnxruntime (no custom-op library is loaded), so only optimized graphs may use them.
+ORT_DOMAINS = frozenset({"com.microsoft", "com.microsoft.nchwc"})
+
+
+def _load_optimized(root: str, data: dict, kinds: dict[str, str]) -> dict[str, GraphSpec]:
+    """The manifest's `optimized` graphs, each checked like a source graph (path, size, hash, external
+    data, opset, IO equal to the source graph's) and bound to the source graph's sha256."""
+    out = {}
+    for name, entry in data["optimized"]["graphs"].items():
+        source = data["graphs"][name]
+        where = f"optimized.graphs.{name}"
+        if entry["source_sha256"] != source["sha256"]:
+            raise BundleError(f"{entry['file']}: made from a graph with sha256 {entry['source_sha256']}, but "
+                              f"graphs.{name}.sha256 is {source['sha256']} (stale optimized graph; rebuild it)")
+        spec = {**entry, "inputs": source["inputs"], "outputs": source["outputs"]}
+        out[name] = _load_graph(root, name, kinds[name], spec, data["opset"], where, ORT_DOMAINS)
+    return out

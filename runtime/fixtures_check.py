@@ -81,8 +81,10 @@ def compare_arrays(actual: np.ndarray, reference: np.ndarray, atol: float, rtol:
 def _check_graphs(bundle, index: dict, providers) -> list[dict]:
     import onnxruntime as ort
 
+    from runtime.optimized import ort_level, session_sources
     from runtime.session import session_options
 
+    sources = session_sources(bundle, tuple(providers))
     rows = []
     for name, rel in sorted(index.get("graphs", {}).items()):
         if name not in bundle.graphs:
@@ -94,14 +96,19 @@ def _check_graphs(bundle, index: dict, providers) -> list[dict]:
                   [t.name for t in spec.outputs if f"out/{t.name}" not in data]
         if missing:
             raise BundleError(f"{rel}: missing recorded tensors {missing} for graph '{name}'")
-        session = ort.InferenceSession(spec.session_source(), session_options(None, None, True), providers=list(providers))
-        outputs = session.run([t.name for t in spec.outputs], feeds)
         atol = spec.atol if spec.atol is not None else 1e-5
         rtol = spec.rtol if spec.rtol is not None else 1e-5
-        for t, value in zip(spec.outputs, outputs):
-            row = {"graph": name, "output": t.name, "atol": atol, "rtol": rtol}
-            row.update(compare_arrays(value, data[f"out/{t.name}"], atol, rtol))
-            rows.append(row)
+        # the source graph, and the saved optimized copy the runtime builds sessions from when it can
+        for label, source, level in [(name, spec.session_source(), "all")] + (
+                [(f"{name} (optimized)", sources.sources[name], sources.level)] if sources.optimized else []):
+            options = session_options(None, None, True)
+            options.graph_optimization_level = ort_level(level)
+            session = ort.InferenceSession(source, options, providers=list(providers))
+            outputs = session.run([t.name for t in spec.outputs], feeds)
+            for t, value in zip(spec.outputs, outputs):
+                row = {"graph": label, "output": t.name, "atol": atol, "rtol": rtol}
+                row.update(compare_arrays(value, data[f"out/{t.name}"], atol, rtol))
+                rows.append(row)
     return rows
 
 
@@ -186,10 +193,10 @@ def check_bundle_fixtures(bundle_dir: str, json: bool = False, providers=("CPUEx
 
 def format_report(report: dict) -> str:
     """A readable table of a check_bundle_fixtures report."""
-    lines = [f"bundle {report['bundle']}", "", f"  {'graph':<16} {'output':<14} {'max_abs':>10} {'max_rel':>10} "
+    lines = [f"bundle {report['bundle']}", "", f"  {'graph':<26} {'output':<14} {'max_abs':>10} {'max_rel':>10} "
              f"{'min_atol':>10} {'atol':>8}  ok"]
     for r in report["graphs"]:
-        lines.append(f"  {r['graph']:<16} {r['output']:<14} {r['max_abs']:10.2e} {r['max_rel']:10.2e} "
+        lines.append(f"  {r['graph']:<26} {r['output']:<14} {r['max_abs']:10.2e} {r['max_rel']:10.2e} "
                      f"{r['min_atol']:10.2e} {r['atol']:8.1e}  {'yes' if r['ok'] else 'NO'}")
     lines += ["", f"  {'plan':<28} {'traj_max_m':>10} {'traj_mean_m':>11} {'dQ':>8} {'exit':>9} {'selected':>9}  ok"]
     for r in report["plans"]:

@@ -310,4 +310,36 @@ def check_manifest(data: dict) -> list[str]:
                 for key in ("atol", "rtol"):
                     if c.get(tol, key, float, f"{here}.tolerance") is not None:
                         _check_number(c, tol[key], f"{here}.tolerance.{key}", low=0)
+    _check_optimized(c, data, graphs)
     return c.problems
+
+
+OPTIMIZATION_LEVELS = ("disable_all", "basic", "extended", "all")
+
+
+def _check_optimized(c: _Checker, data: dict, graphs: dict) -> None:
+    """The optional `optimized` section (runtime.optimized): saved onnxruntime-optimized graphs."""
+    opt = c.get(data, "optimized", dict, "", optional=True, nullable=True)
+    if opt is None:
+        return
+    c.get(opt, "onnxruntime", str, "optimized")
+    providers = c.get(opt, "providers", list, "optimized")
+    if providers is not None and not (providers and all(isinstance(p, str) for p in providers)):
+        c.fail("optimized.providers", f"expected a non-empty list of provider names, got {providers!r}")
+    for key in ("save_level", "load_level"):
+        level = c.get(opt, key, str, "optimized")
+        if level is not None and level not in OPTIMIZATION_LEVELS:
+            c.fail(f"optimized.{key}", f"{level!r} is not one of {', '.join(OPTIMIZATION_LEVELS)}")
+    table = c.get(opt, "graphs", dict, "optimized") or {}
+    if isinstance(graphs, dict) and set(table) != set(graphs):
+        c.fail("optimized.graphs", f"graphs {sorted(table)} != the graph table's {sorted(graphs)}")
+    for name, entry in table.items():
+        here = f"optimized.graphs.{name}"
+        _check_file_entry(c, entry, here)
+        if not isinstance(entry, dict):
+            continue
+        for i, ext in enumerate(c.get(entry, "external_data", list, here, optional=True) or []):
+            _check_file_entry(c, ext, f"{here}.external_data[{i}]")
+        digest = c.get(entry, "source_sha256", str, here)
+        if digest is not None and not _HEX64.match(digest):
+            c.fail(f"{here}.source_sha256", "expected 64 lowercase hex digits")

@@ -10,8 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterator
 
-import onnx
-from onnx import AttributeProto, TensorProto
+from runtime.onnx_proto import NUMPY_NAMES, AttributeProto, GraphProto, ModelProto, TensorProto
 
 _EXTERNAL_KEYS = frozenset({"location", "offset", "length", "checksum", "basepath"})
 _STANDARD_DOMAINS = frozenset({"", "ai.onnx"})
@@ -28,22 +27,22 @@ class ExternalRef:
     problem: str | None  # set when the entry itself is malformed
 
 
-def parse_model(raw: bytes) -> onnx.ModelProto:
+def parse_model(raw: bytes) -> ModelProto:
     """ModelProto from bytes; external data stays unloaded (the bytes never name a file to open)."""
-    model = onnx.ModelProto()
+    model = ModelProto()
     model.ParseFromString(raw)
     return model
 
 
 def _dtype_name(elem_type: int) -> str:
-    try:
-        return onnx.helper.tensor_dtype_to_np_dtype(elem_type).name
-    except Exception:  # noqa: BLE001 - unknown or non-numpy type (e.g. string): report its ONNX name
-        return onnx.TensorProto.DataType.Name(elem_type).lower() if elem_type in TensorProto.DataType.values() \
-            else f"onnx-type-{elem_type}"
+    if elem_type in NUMPY_NAMES:
+        return NUMPY_NAMES[elem_type]
+    # a type numpy lacks (string, bfloat16, float8...): its ONNX name
+    return TensorProto.DataType.Name(elem_type).lower() if elem_type in TensorProto.DataType.values() \
+        else f"onnx-type-{elem_type}"
 
 
-def io_signature(model: onnx.ModelProto) -> tuple[list[dict], list[dict]]:
+def io_signature(model: ModelProto) -> tuple[list[dict], list[dict]]:
     """(inputs, outputs) as manifest-style dicts {name, dtype, shape}; shape dims int | str | None.
 
     Initializers listed as graph inputs (old IR) are not inputs. A dim with neither value nor name is None;
@@ -73,7 +72,7 @@ def io_signature(model: onnx.ModelProto) -> tuple[list[dict], list[dict]]:
     return inputs, outputs
 
 
-def _tensors_in_graph(graph: onnx.GraphProto) -> Iterator[TensorProto]:
+def _tensors_in_graph(graph: GraphProto) -> Iterator[TensorProto]:
     yield from graph.initializer
     for sparse in graph.sparse_initializer:
         yield sparse.values
@@ -100,13 +99,13 @@ def _tensors_in_nodes(nodes) -> Iterator[TensorProto]:
                 yield from _tensors_in_graph(sub)
 
 
-def all_tensors(model: onnx.ModelProto) -> Iterator[TensorProto]:
+def all_tensors(model: ModelProto) -> Iterator[TensorProto]:
     yield from _tensors_in_graph(model.graph)
     for function in model.functions:
         yield from _tensors_in_nodes(function.node)
 
 
-def external_refs(model: onnx.ModelProto) -> list[ExternalRef]:
+def external_refs(model: ModelProto) -> list[ExternalRef]:
     """Every tensor whose data_location is EXTERNAL, with its parsed (not yet path-checked) location."""
     refs = []
     for tensor in all_tensors(model):
@@ -136,7 +135,7 @@ def external_refs(model: onnx.ModelProto) -> list[ExternalRef]:
     return refs
 
 
-def non_standard_domains(model: onnx.ModelProto) -> list[str]:
+def non_standard_domains(model: ModelProto) -> list[str]:
     """Operator domains used by nodes that are neither standard ONNX nor a function defined in the model."""
     local = {f.domain for f in model.functions}
     used = set()
@@ -156,7 +155,7 @@ def non_standard_domains(model: onnx.ModelProto) -> list[str]:
     return sorted(d for d in used if d not in _STANDARD_DOMAINS and d not in local)
 
 
-def default_opset(model: onnx.ModelProto) -> int | None:
+def default_opset(model: ModelProto) -> int | None:
     for entry in model.opset_import:
         if entry.domain in _STANDARD_DOMAINS:
             return int(entry.version)

@@ -111,10 +111,11 @@ class Runtime:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 text_cache_size: int = 256, allow_spinning: bool = False) -> None:
+                 text_cache_size: int = 256, allow_spinning: bool = False, optimized: str = "auto") -> None:
         self.bundle = bundle
         self.config = bundle.config()
-        self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning)
+        self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning,
+                                  optimized)
         self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])
         self.preprocessing = bundle.manifest["preprocessing"]
         self.n_tokens = int(bundle.manifest["text"]["n_tokens"])

@@ -21,6 +21,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.bundle import Bundle
+from runtime.optimized import ort_level, session_sources
 
 PROVIDER_DEVICES = {
     "CPUExecutionProvider": "cpu",
@@ -141,7 +142,10 @@ class StageRunner:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 allow_spinning: bool = False) -> None:
+                 allow_spinning: bool = False, optimized: str = "auto") -> None:
+        """optimized: build sessions from the bundle's saved optimized graphs when this onnxruntime made
+        them ('auto', else the source graphs; `self.sources.note` says why), 'require' them (BundleError
+        otherwise) or never use them ('off'); see runtime.optimized."""
         self.providers = tuple(providers)
         if not self.providers:
             raise ValueError("providers must name at least one execution provider")
@@ -154,8 +158,10 @@ class StageRunner:
         self.device = device_for(self.providers)
         self.stages = stage_table(bundle)
         options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
-        self.sessions = {name: ort.InferenceSession(spec.session_source(), options, providers=list(self.providers))
-                         for name, spec in bundle.graphs.items()}
+        self.sources = session_sources(bundle, self.providers, optimized)
+        options.graph_optimization_level = ort_level(self.sources.level)
+        self.sessions = {name: ort.InferenceSession(source, options, providers=list(self.providers))
+                         for name, source in self.sources.sources.items()}
         self.store = ValueStore(self.device)
         for stage in self.stages.values():
             graph = bundle.graphs[stage.graph]
