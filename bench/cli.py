@@ -33,6 +33,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", action="store_true",
                         help="measure the per-stage latency profile and store it in the bundle instead")
     parser.add_argument("--scenes", default=None, help="scenes for --profile (default: the committed fixtures)")
+    parser.add_argument("--cold-start", action="store_true",
+                        help="instead: process start to first plan result, saved optimized graphs vs source graphs "
+                             "(bench/cold_start.py; --frames runs each)")
 
 
 def _stats(samples_ms) -> dict:
@@ -143,7 +146,19 @@ def _profile(args) -> int:
     return 0
 
 
+def _cold_start(args) -> int:
+    from bench.cold_start import cold_start, format_cold_start
+
+    result = cold_start(args.bundle, runs=args.frames, threads=1)
+    print(f"bundle {args.bundle}  1 onnxruntime thread per process\n" + format_cold_start(result))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps({"bundle": args.bundle, "cold_start": result}, indent=1) + "\n")
+    return 0
+
+
 def run(args) -> int:
+    if args.cold_start:
+        return _cold_start(args)
     try:
         return _profile(args) if args.profile else _bench(args)
     except ValueError as exc:  # BundleError, ModelSourceError, bad options are ValueErrors with a message
