@@ -132,8 +132,9 @@ def choose(table: Table, *, budget_ms: float | None = None, min_score: float | N
     return Choice(policy, mode, stat, request, bootstrap_ci(policy, stat, n_boot=n_boot, seed=seed), tests)
 
 
-def eta_record(choice: Choice, scored: ScoredTrace) -> dict:
-    """The manifest's `eta` object with its provenance."""
+def eta_record(choice: Choice, scored: ScoredTrace, cross_validated: dict | None = None) -> dict:
+    """The manifest's `eta` object with its provenance. expected_score / expected_latency_ms are in-sample
+    (eta chosen and scored on the same scenes); `cross_validated` (calibration.crossval) is the honest one."""
     eta = choice.eta
     prov = {"source": "calibration", "trace_sha256": scored.trace.sha256, "scene_count": len(scored.trace),
             "budget_ms": choice.request.get("budget_ms"), "statistic": choice.stat,
@@ -148,6 +149,8 @@ def eta_record(choice: Choice, scored: ScoredTrace) -> dict:
                                               "latency_ms": choice.ci["latency_ms"]},
             "eta_is_inf": math.isinf(eta), "threads": scored.trace.header.get("threads"),
             "host": scored.trace.header.get("host")}
+    if cross_validated is not None:
+        prov["cross_validated"] = cross_validated
     return {"value": ETA_NEVER_STOPS if math.isinf(eta) else float(eta), "provenance": prov}
 
 
@@ -160,10 +163,10 @@ def check_trace_matches_bundle(bundle_dir, trace: Trace) -> None:
         raise ValueError(f"{trace.path}: exits {trace.exits} differ from the bundle's {manifest['exits']}")
 
 
-def write_eta(bundle_dir, choice: Choice, scored: ScoredTrace) -> str:
+def write_eta(bundle_dir, choice: Choice, scored: ScoredTrace, cross_validated: dict | None = None) -> str:
     """Write eta with provenance into the manifest and re-sign; returns the new manifest_sha256."""
     check_trace_matches_bundle(bundle_dir, scored.trace)
-    return update_manifest(bundle_dir, eta=eta_record(choice, scored))
+    return update_manifest(bundle_dir, eta=eta_record(choice, scored, cross_validated))
 
 
 # --- deadline mode --------------------------------------------------------------------------------------

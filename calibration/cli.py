@@ -37,7 +37,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--show-eta", default="70,80,90,95",
                         help="eta rows shown in the printed table besides fixed exits and the chosen one")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (default 1000)")
-    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (and the cross-validation split seed)")
+    cv = parser.add_mutually_exclusive_group()
+    cv.add_argument("--folds", type=int, default=None,
+                    help="k-fold cross-validated estimate of the chosen eta (default 5 folds)")
+    cv.add_argument("--holdout", type=float, default=None, metavar="FRACTION",
+                    help="instead of k folds: choose on 1-FRACTION of the scenes, score on the held-out FRACTION")
     parser.add_argument("--json", dest="json_out", help="write the full table, choice and reports as JSON here")
     parser.add_argument("--plots", help="directory for frontier.png and exit_histogram.png")
     parser.add_argument("--write-profile", action="store_true", help="store the traces' latency profile in the bundle")
@@ -69,6 +74,12 @@ def _navsim_files(items: list[str]) -> dict[int, str]:
     return out
 
 
+def _choose_kwargs(args) -> dict:
+    """The selection request of the command line (calibration.calibrate.choose's keywords)."""
+    return {"budget_ms": args.budget_ms, "min_score": args.min_score, "risk": args.risk, "delta": args.delta,
+            "stat": args.stat, "risk_reference": args.risk_reference, "risk_loss": args.risk_loss, "kappa": args.kappa}
+
+
 def run(args) -> int:
     from calibration.calibrate import build_table, choose, load_scored_trace, replay_deadline, write_eta
     from calibration.latency import profile_from_trace, write_latency_profile
@@ -93,9 +104,7 @@ def run(args) -> int:
            "table": table.to_json()}
     choice, err = None, None
     try:
-        choice = choose(table, budget_ms=args.budget_ms, min_score=args.min_score, risk=args.risk, delta=args.delta,
-                        stat=args.stat, risk_reference=args.risk_reference, risk_loss=args.risk_loss,
-                        kappa=args.kappa, n_boot=args.bootstrap, seed=args.seed)
+        choice = choose(table, **_choose_kwargs(args), n_boot=args.bootstrap, seed=args.seed)
     except NoFeasibleEta as exc:
         err = str(exc)
     except ValueError as exc:
@@ -125,8 +134,18 @@ def run(args) -> int:
         plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, hist or table.adaptive[-1:],
                              chosen=choice.policy if choice else None)
         print(f"wrote {Path(args.plots) / 'frontier.png'} and {Path(args.plots) / 'exit_histogram.png'}")
+    cv_estimate = None
     if choice is not None:
         print(choice.summary())
+        from calibration.crossval import cross_validate, format_comparison
+
+        try:
+            cv_estimate = cross_validate(scored, _choose_kwargs(args), _grid(args.grid), folds=args.folds,
+                                         holdout=args.holdout, seed=args.seed)
+            print(format_comparison(choice, cv_estimate, len(scored.trace)))
+            out["cross_validated"] = cv_estimate.to_json()
+        except ValueError as exc:  # too few scenes for the requested split
+            print(f"no cross-validated estimate: {exc}")
         out["choice"] = {"eta": None if math.isinf(choice.eta) else choice.eta, "eta_is_inf": math.isinf(choice.eta),
                          "mode": choice.mode, "request": choice.request, "stat": choice.stat, "ci": choice.ci,
                          "mean_score": 100 * choice.policy.mean_score,
@@ -144,7 +163,8 @@ def run(args) -> int:
     try:
         if args.write_profile:
             write_latency_profile(args.bundle, profile)
-        digest = write_eta(args.bundle, choice, scored)
+        digest = write_eta(args.bundle, choice, scored,
+                           cross_validated=cv_estimate.to_json() if cv_estimate is not None else None)
     except (ValueError, ManifestError, OSError) as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
