@@ -111,28 +111,113 @@ def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int):
 
 
 def _plans_picture(rows, out_png: Path) -> None:
-    """Tile `scenes.bev.draw_scene` pictures of the first scenes: every attempted exit's trajectory,
-    coloured by its true score, labelled with exit and Q (the returned one starred)."""
-    import cv2
+    """The first scenes, one row each (scenes.plan_picture): camera with every attempted exit's trajectory,
+    bird's-eye view zoomed to the trajectories with the expert on top, one colour bar of the true score."""
     import numpy as np
 
-    from scenes.bev import draw_scene
     from scenes.evaluator import evaluate
+    from scenes.plan_picture import PlanRow, plan_picture
 
-    tiles = []
-    for k, (scene, result, _, _) in enumerate(rows[:PICTURE_SCENES]):
+    pictures = []
+    for scene, result, _, _ in rows[:PICTURE_SCENES]:
         trajs = np.stack([a.trajectory for a in result.attempts])
         scores = evaluate(scene, trajs)["score"]
-        labels = [f"exit {a.exit} Q={a.q:.1f}" + (" *" if a.exit == result.selected_exit else "") for a in result.attempts]
-        tile = out_png.with_name(f".plan_tile_{k}.png")
-        draw_scene(scene, str(tile), trajectories=trajs, scores=scores, labels=labels)
-        tiles.append(cv2.imread(str(tile)))
-        tile.unlink()
-    if tiles:
-        width = max(t.shape[1] for t in tiles)
-        tiles = [cv2.copyMakeBorder(t, 0, 0, 0, width - t.shape[1], cv2.BORDER_CONSTANT, value=(255, 255, 255))
-                 for t in tiles]
-        cv2.imwrite(str(out_png), np.concatenate(tiles, axis=0))
+        selected = [a.exit for a in result.attempts].index(result.selected_exit)
+        labels = [f"exit {a.exit} Q={a.q:.0f} PDMS={100 * s:.0f}" + (" *" if k == selected else "")
+                  for k, (a, s) in enumerate(zip(result.attempts, scores))]
+        title = (f"{scene.scene_id} ({scene.scenario}, {scene.command_name}): returned exit {result.selected_exit}, "
+                 f"true PDMS {100 * scores[selected]:.0f}\n{result.caption}")
+        pictures.append(PlanRow(scene.camera, scene.ego_history, trajs, scores, labels, selected, title,
+                                scene.camera_intrinsics, scene.camera_to_ego, scene))
+    if pictures:
+        plan_picture(out_png, pictures, "true PDM score (scenes evaluator); * = returned, dashed = expert")
+
+
+REFERENCES = (("expert", "expert"), ("constant velocity", "constant-velocity"), ("hard brake 3 m/s2", "hard-brake"))
+
+
+def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str, float],
+               cross_validated: float | None = None) -> str:
+    """One sentence from the numbers: the chosen adaptive policy against the best fixed exit within the
+    budget, and against the constant-velocity baseline. Scores 0-1 in the policies, x100 in `references`."""
+    a = 100 * chosen.mean_score
+    eta = "inf" if math.isinf(chosen.eta) else f"{chosen.eta:.4g}"
+    within = [p for p in fixed if p.stat_ms(stat) <= budget_ms]
+    cv = "" if cross_validated is None else f" (cross-validated {cross_validated:.2f})"
+    if not within:
+        text = (f"no fixed exit fits the {budget_ms:.1f} ms budget ({stat}); adaptive eta={eta} scores {a:.2f}{cv} "
+                f"at {chosen.stat_ms(stat):.1f} ms")
+    else:
+        best = max(within, key=lambda p: (p.mean_score, -p.stat_ms(stat)))
+        b = 100 * best.mean_score
+        if a > b + 1e-9:
+            text = (f"adaptive eta={eta} beats every fixed exit within the {budget_ms:.1f} ms budget ({stat}): "
+                    f"{a:.2f}{cv} vs {best.name} {b:.2f} (+{a - b:.2f})")
+        elif a >= b - 1e-9:
+            text = f"adaptive eta={eta} ties the best fixed exit within the {budget_ms:.1f} ms budget, {best.name} ({b:.2f})"
+        else:
+            text = (f"{best.name} beats the chosen eta={eta} within this {budget_ms:.1f} ms budget ({stat}): "
+                    f"{b:.2f} vs {a:.2f}{cv} ({a - b:+.2f})")
+    const = references.get("constant velocity")
+    if const is not None:
+        top = max([a] + [100 * p.mean_score for p in within])
+        text += f"; {'above' if top > const else 'not above'} the constant-velocity baseline ({const:.2f})"
+    return text
+
+
+def _summary(out: Path, traces: Path, rows, bundle: Path) -> None:
+    """The paper-style table with the reference trajectories on the same scenes, a legend line per column
+    and a conclusion computed from the numbers."""
+    import json
+
+    import numpy as np
+
+    from calibration.calibrate import build_table, load_scored_trace
+    from calibration.replay import policy_row, replay_adaptive
+    from runtime.bundle import load_bundle
+    from scenes.candidates import NAMED
+    from scenes.evaluator import evaluate
+
+    scored = load_scored_trace(traces)
+    table = build_table(scored, [])
+    provenance = load_bundle(bundle).manifest["eta"]["provenance"]
+    eta = float(load_bundle(bundle).eta)
+    chosen = replay_adaptive(scored.trace, scored.scores, math.inf if eta > 100 else eta)
+    budget = provenance.get("budget_ms")
+    stat = provenance.get("statistic") or "mean"
+    kept = set(scored.trace.scene_ids)
+    scenes = [scene for scene, _, _, _ in rows if scene.scene_id in kept]
+    references = {label: 100 * float(np.mean([evaluate(sc, NAMED[name](sc)[None])["score"][0] for sc in scenes]))
+                  for label, name in REFERENCES}
+    exits, by = table.exits, table.by_block
+    hist_head = " ".join(f"{'B' + str(e):>5}" for e in exits)
+    head = f"  {'policy or reference':<24} {'score':>7} {'by B' + str(by):>7} | {hist_head} | {'mean':>7} {'p95':>7} {'E[C]':>7}"
+    print(f"{len(scenes)} scenes, the same for every row")
+    print(head + "\n  " + "-" * (len(head) - 2))
+    blank = " ".join(f"{'-':>5}" for _ in exits)
+    for label, score in references.items():
+        print(f"  {label:<24} {score:7.2f} {'-':>7} | {blank} | {'-':>7} {'-':>7} {'-':>7}")
+    for policy, mark in [(p, "") for p in table.fixed] + [(chosen, " *")]:
+        r = policy_row(policy, exits, by)
+        hist = " ".join(f"{100 * r['exit_histogram'][str(e)]:5.1f}" for e in exits)
+        print(f"  {r['policy'] + mark:<24} {r['mean_score']:7.2f} {100 * r[f'exit_by_b{by}']:6.1f}% | {hist} | "
+              f"{r['latency_mean_ms']:7.1f} {r['latency_p95_ms']:7.1f} {r['expected_cost_ms']:7.1f}")
+    budget_text = f"{budget:.1f} ms ({stat})" if budget is not None else "none recorded"
+    print("  legend:")
+    print("    score      mean true PDM score x100 (scenes evaluator) of the trajectory the row returns")
+    print("    expert     the scene's recorded expert trajectory; constant velocity / hard brake: simple references "
+          "built from the current state (scenes/candidates.py); not planners, so no latency")
+    print(f"    by B{by:<6} share of scenes where planning stopped at or before exit {by}")
+    print(f"    {f'B{exits[0]}..B{exits[-1]}':<10} share of scenes (%) stopping at each exit")
+    print("    mean, p95  per-frame latency (ms) replayed from the stage times measured in step 3")
+    print("    E[C]       the paper's expected cost (ms): sum over exits of P(stop there) x mean cost of getting there")
+    print(f"    *          the eta calibrated in step 4 for the budget {budget_text}, written into the bundle")
+    cv = None
+    calibration_json = out / "calibration.json"
+    if calibration_json.is_file():
+        cv = (json.loads(calibration_json.read_text()).get("cross_validated") or {}).get("mean_score")
+    if budget is not None:
+        print("conclusion: " + conclusion(chosen, table.fixed, float(budget), stat, references, cv))
 
 
 def run(args) -> int:
@@ -184,6 +269,8 @@ def run(args) -> int:
     _banner("5/5 plan the scenes with the chosen eta")
     rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads)
     _plans_picture(rows, out / "plans.png")
+    _banner("summary")
+    _summary(out, traces, rows, bundle)
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))
     return 0 if mismatches == 0 else 1

@@ -16,7 +16,7 @@ def plot_frontier(path, fixed: list[Policy], adaptive: list[Policy], stat: str =
                   chosen: Policy | None = None, budget_ms: float | None = None, title: str = "") -> None:
     """Mean true score (x100) against the latency `stat` for fixed exits, the full path, the eta sweep,
     the chosen eta and the budget line; writes a PNG."""
-    fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(9.5, 5.0), dpi=120)
     pts = sorted(((p.stat_ms(stat), 100 * p.mean_score, p) for p in adaptive), key=lambda t: (t[0], t[1]))
     ax.plot([t[0] for t in pts], [t[1] for t in pts], "-", color="tab:blue", lw=1.2, alpha=0.6, zorder=1)
     ax.scatter([t[0] for t in pts], [t[1] for t in pts], s=14, color="tab:blue", zorder=2,
@@ -43,7 +43,10 @@ def plot_frontier(path, fixed: list[Policy], adaptive: list[Policy], stat: str =
     ax.set_ylabel("mean true score (x100)")
     ax.set_title(title or "quality-latency frontier")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.margins(x=0.08, y=0.12)  # room inside the frame for the point labels
+    for text in ax.texts:  # labels stay on the canvas: drawn inside the axes, clipped at its edge otherwise
+        text.set_clip_on(True)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # off the data
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -17,6 +17,10 @@ def test_demo_runs_end_to_end_and_every_plan_equals_the_replay(tmp_path):
         assert step in proc.stdout
     n_scenes = len(list((ROOT / "scenes" / "fixtures").glob("*.npz")))
     assert f"runtime equals the offline replay on {n_scenes}/{n_scenes} scenes" in proc.stdout
+    summary = proc.stdout.split("=== summary")[-1]  # references beside the policies, a legend, a conclusion
+    for row in ("expert", "constant velocity", "hard brake", "fixed B15", " *", "legend:", "E[C]", "conclusion: "):
+        assert row in summary, row
+    assert "cross-validated" in proc.stdout
     for picture in ("frontier.png", "exit_histogram.png", "plans.png"):
         assert (out / picture).stat().st_size > 10_000
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
