@@ -30,26 +30,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 class Progress:
-    """A one-line progress bar on stderr (redrawn in place on a terminal, one line per 10% otherwise)."""
+    """The trace's progress bar on stderr (awam.progress: in place on a terminal, plain lines otherwise)."""
 
     def __init__(self, total: int, label: str):
-        self.total, self.label, self.done, self.start, self._last = max(total, 0), label, 0, time.monotonic(), -1
-        self.tty = sys.stderr.isatty()
+        from awam.progress import bar
+
+        self._bar = bar(max(total, 0), label)
 
     def step(self, note: str = "") -> None:
-        self.done += 1
-        frac = self.done / self.total if self.total else 1.0
-        if not self.tty and int(10 * frac) == self._last and self.done != self.total:
-            return
-        self._last = int(10 * frac)
-        elapsed = time.monotonic() - self.start
-        eta_s = elapsed / self.done * (self.total - self.done) if self.done else 0.0
-        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-        line = f"{self.label} [{bar}] {self.done}/{self.total} {elapsed:.0f}s elapsed, ~{eta_s:.0f}s left {note}"
-        sys.stderr.write(("\r" + line) if self.tty else (line + "\n"))
-        if self.tty and self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        self._bar.set_postfix_str(note, refresh=False)
+        self._bar.update(1)
+        if self._bar.n >= self._bar.total:
+            self._bar.close()
 
 
 @dataclass

@@ -128,16 +128,14 @@ def _producer() -> dict:
             "adaptive_wam": awam_version}
 
 
-def _progress(stream, done: int, total: int, label: str, start: float) -> None:
-    if stream is None:
+def _progress(pbar, done: int, label: str) -> None:
+    """Move the export's bar (awam.progress; None: no bar) to `done` steps, showing what runs next."""
+    if pbar is None:
         return
-    width = 30
-    filled = int(width * done / total) if total else width
-    stream.write(f"\rexport [{'#' * filled}{'-' * (width - filled)}] {done}/{total} "
-                 f"{time.monotonic() - start:5.0f}s  {label:<28}")
-    if done == total:
-        stream.write("\n")
-    stream.flush()
+    pbar.set_postfix_str(label, refresh=False)
+    pbar.update(done - pbar.n)
+    if pbar.n >= pbar.total:
+        pbar.close()
 
 
 def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
@@ -166,10 +164,13 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     total = len(graphs) + len(frames[:fixture_frames]) * (len(e2e) + 1) + 1
     done = 0
     summary = BundleSummary(out_dir=root)
+    from awam.progress import bar
+
+    pbar = None if progress_stream is None else bar(total, "export", progress_stream)
 
     entries = {}
     for spec in graphs:
-        _progress(progress_stream, done, total, f"graph {spec.name}", start)
+        _progress(pbar, done, f"graph {spec.name}")
         t0 = time.monotonic()
         inputs, _ = cases[spec.name]
         import torch
@@ -225,7 +226,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
         index["graphs"][name] = rel
     for k, frame in enumerate(frames[:fixture_frames]):
         for case in frame_plan_cases(model, frame, e2e):
-            _progress(progress_stream, done, total, f"plan frame {k} {case.name}", start)
+            _progress(pbar, done, f"plan frame {k} {case.name}")
             rel = f"fixtures/plan_{len(index['plans']):03d}.npz"
             write_plan_fixture(root / rel, frame, reference_plan(model, frame, case))
             index["plans"].append({"name": f"frame{k} {case.name}", "file": rel, "mode": case.mode,
@@ -235,15 +236,15 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     (fixtures / "index.json").write_text(json.dumps(index, indent=1) + "\n", encoding="utf-8")
     summary.fixture_plans = len(index["plans"])
 
-    _progress(progress_stream, done, total, "saving onnxruntime-optimized graphs", start)
+    _progress(pbar, done, "saving onnxruntime-optimized graphs")
     from runtime.bundle import load_bundle
     from runtime.optimized import save_optimized_graphs
 
     save_optimized_graphs(root)  # sessions then load without graph optimisation (cold start)
-    _progress(progress_stream, done, total, "validating with runtime.bundle", start)
+    _progress(pbar, done, "validating with runtime.bundle")
 
     summary.manifest_sha256 = load_bundle(root).manifest_sha256
-    _progress(progress_stream, total, total, "done", start)
+    _progress(pbar, total, "done")
     summary.seconds = time.monotonic() - start
     return summary
 
