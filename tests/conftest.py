@@ -12,15 +12,21 @@ TINY_SOURCE = "random-init:tiny:0"
 
 
 @pytest.fixture(scope="session")
-def tiny_bundle(tmp_path_factory) -> Path:
-    """`awam export --config tiny --random-init --seed 0` (one fixture frame) through the real CLI.
-
-    Read-only: a test that edits a bundle copies it first (shutil.copytree)."""
+def tiny_export(tmp_path_factory) -> subprocess.CompletedProcess:
+    """`awam export --config tiny --random-init --seed 0 --fixtures 1` through the real CLI, once per test
+    session (an export is the slowest step of the suite); `.args[-3]` is the bundle, stdout/stderr are the
+    CLI's (its summary table and progress bar, for tests of the export command itself)."""
     out = tmp_path_factory.mktemp("tiny_bundle") / "B"
     proc = subprocess.run([sys.executable, "-m", "awam", "export", "--config", "tiny", "--random-init", "--seed", "0",
                            "--out", str(out), "--fixtures", "1"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    return out
+    return proc
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tiny_export) -> Path:
+    """The bundle of `tiny_export`. Read-only: a test that edits a bundle copies it first (shutil.copytree)."""
+    return Path(tiny_export.args[tiny_export.args.index("--out") + 1])
 
 
 @pytest.fixture(scope="module")

@@ -30,13 +30,12 @@ def _awam(*args, check=True, env=None, timeout=900) -> subprocess.CompletedProce
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("export") / "B"
-    result = _awam("export", "--config", "tiny", "--random-init", "--seed", str(SEED), "--out", str(out),
-                   "--fixtures", "1")
-    assert "total" in result.stdout and "segment_22_30" in result.stdout  # the summary table
-    assert "export [" in result.stderr  # the progress bar
-    return out
+def bundle(tiny_export, tiny_bundle) -> Path:
+    """The session's shared export (tests/conftest.py: the same command, seed 0, one fixture frame)."""
+    assert SEED == 0 and tiny_export.args[-2:] == ["--fixtures", "1"]
+    assert "total" in tiny_export.stdout and "segment_22_30" in tiny_export.stdout  # the summary table
+    assert "export [" in tiny_export.stderr  # the progress bar
+    return tiny_bundle
 
 
 @pytest.fixture(scope="module")
@@ -175,6 +174,8 @@ def test_forced_external_data_loads_in_the_runtime_and_matches(bundle, manifest,
                  for e in t.external_data if e.key == "location"}
     assert locations == {"segment_15_18.onnx.data"}
 
+    manifest = json.loads(json.dumps(manifest))  # a copy: the module's fixture stays as exported
+    manifest.pop("optimized", None)  # the saved optimized copy belongs to the replaced graph (stale)
     entry = manifest["graphs"]["segment_15_18"]
     entry.update(_file_entry(copy, exported.path))
     entry["external_data"] = [_file_entry(copy, data_file)]

@@ -177,17 +177,8 @@ def test_fixture_replay_passes_and_catches_a_changed_reference(bundle_dir, tmp_p
     assert not bad["ok"] and not row["ok"] and row["max_abs"] == pytest.approx(1e-3, rel=1e-2)
 
 
-def test_real_tiny_export_plans_in_every_mode(tmp_path, frame):
-    export_cli = pytest.importorskip("export.cli", reason="export.cli not importable yet (export lands in parallel)")
-    import subprocess
-    import sys
-
-    out = str(tmp_path / "tiny")
-    proc = subprocess.run([sys.executable, "-m", "awam", "export", "--config", "tiny", "--random-init", "--seed", "0",
-                           "--out", out], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    del export_cli
-    rt = Runtime(load_bundle(out), intra_op_threads=2)
+def test_real_tiny_export_plans_in_every_mode(tiny_bundle, frame):
+    rt = Runtime(load_bundle(tiny_bundle), intra_op_threads=2)  # the session's shared tiny export
     trace = rt.plan(*frame, seed=0, mode="trace")
     assert [a.exit for a in trace.attempts] == list(rt.bundle.exits)
     assert all(np.all(np.isfinite(a.trajectory)) for a in trace.attempts)
