@@ -122,3 +122,13 @@ def test_runtime_import_path_does_not_import_onnx(optimized_bundle):
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_cold_start_bench_runs_both_variants_in_fresh_processes(optimized_bundle):
+    from bench.cold_start import cold_start, format_cold_start
+
+    result = cold_start(optimized_bundle, runs=1)
+    assert result["optimized"]["runs"][0]["startup_ms"]["sessions_from"] == "saved optimized graphs"
+    assert result["source"]["runs"][0]["startup_ms"]["sessions_from"] == "source graphs"
+    assert all(r["first_result_s"] <= r["exit_s"] for v in ("optimized", "source") for r in result[v]["runs"])
+    assert "source / optimized:" in format_cold_start(result)
