@@ -127,9 +127,11 @@ def plan_picture(path, rows: list[PlanRow], value_label: str) -> None:
     if not rows:
         raise ValueError("plan_picture needs at least one row")
     cmap, norm = plt.get_cmap("RdYlGn"), plt.Normalize(0.0, 1.0)
-    fig = plt.figure(figsize=(11, 3.4 * len(rows)), dpi=100)
-    grid = fig.add_gridspec(len(rows), 2, width_ratios=[2.2, 1.0], left=0.02, right=0.80, top=0.95, bottom=0.05,
-                            wspace=0.08, hspace=0.3)
+    height_in = 3.4 * len(rows) + 0.5
+    fig = plt.figure(figsize=(11, height_in), dpi=100)
+    # fixed margins in inches: room for each row's two-line title above and the axis label below
+    grid = fig.add_gridspec(len(rows), 2, width_ratios=[2.2, 1.0], left=0.02, right=0.80, top=1 - 0.6 / height_in,
+                            bottom=0.45 / height_in, wspace=0.08, hspace=0.35)
     for r, row in enumerate(rows):
         _draw_row(fig.add_subplot(grid[r, 0]), fig.add_subplot(grid[r, 1]), row, cmap, norm)
     bar = fig.add_axes([0.93, 0.1, 0.015, 0.8])
