@@ -39,6 +39,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from runtime.trust_cli import add_trust_arguments
 
     add_trust_arguments(parser)
+    parser.add_argument("--cold-start", action="store_true",
+                        help="instead: process start to first plan result, saved optimized graphs vs source graphs "
+                             "(bench/cold_start.py; --frames runs each)")
 
 
 def _stats(samples_ms) -> dict:
@@ -168,7 +171,19 @@ def _soak(args) -> int:
     return 0 if rep["repeat_mismatches"] == 0 else 1
 
 
+def _cold_start(args) -> int:
+    from bench.cold_start import cold_start, format_cold_start
+
+    result = cold_start(args.bundle, runs=args.frames, threads=1)
+    print(f"bundle {args.bundle}  1 onnxruntime thread per process\n" + format_cold_start(result))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps({"bundle": args.bundle, "cold_start": result}, indent=1) + "\n")
+    return 0
+
+
 def run(args) -> int:
+    if args.cold_start:
+        return _cold_start(args)
     try:
         if args.soak is not None:
             return _soak(args)

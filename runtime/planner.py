@@ -142,7 +142,7 @@ class Runtime:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 text_cache_size: int = 256, allow_spinning: bool = False) -> None:
+                 text_cache_size: int = 256, allow_spinning: bool = False, optimized: str = "auto") -> None:
         if not isinstance(bundle, Bundle) or bundle.trust is None:
             raise BundleError("Runtime needs a Bundle returned by runtime.bundle.load_bundle(path, "
                               "trusted_keys=[...]) (or allow_unsigned=True), which checks its signature; got "
@@ -150,7 +150,8 @@ class Runtime:
         self.bundle = bundle
         self._lock = threading.RLock()
         self.config = bundle.config()
-        self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning)
+        self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning,
+                                  optimized)
         if bundle.release_state is not None:  # the sessions exist: this release is the one the vehicle runs
             record_release(bundle.release_state, bundle.release, bundle.manifest_sha256)
         self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])

@@ -21,6 +21,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.bundle import Bundle
+from runtime.optimized import ort_level, session_sources
 
 PROVIDER_DEVICES = {
     "CPUExecutionProvider": "cpu",
@@ -136,17 +137,18 @@ def session_options(intra_op_threads: int | None, inter_op_threads: int | None,
     return so
 
 
-def _session(spec, options: ort.SessionOptions, providers: tuple) -> ort.InferenceSession:
-    """onnxruntime session of one validated graph; a graph onnxruntime refuses is a BundleError naming it."""
+def _session(rel: str, source, options: ort.SessionOptions, providers: tuple) -> ort.InferenceSession:
+    """onnxruntime session of one validated graph (`source`: its verified bytes or path; `rel`: its file in
+    the bundle); a graph onnxruntime refuses is a BundleError naming it."""
     from runtime.bundle import BundleError
 
     try:
-        return ort.InferenceSession(spec.session_source(), options, providers=list(providers))
+        return ort.InferenceSession(source, options, providers=list(providers))
     except (KeyboardInterrupt, SystemExit):
         raise
     except BaseException as exc:  # noqa: BLE001 - Fail, InvalidGraph, MemoryError (bad_alloc), ...
         text = " ".join(str(exc).split())[:300]
-        raise BundleError(f"{spec.file.rel}: onnxruntime cannot build a session ({type(exc).__name__}: {text})") \
+        raise BundleError(f"{rel}: onnxruntime cannot build a session ({type(exc).__name__}: {text})") \
             from None
 
 
@@ -155,7 +157,10 @@ class StageRunner:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 allow_spinning: bool = False) -> None:
+                 allow_spinning: bool = False, optimized: str = "auto") -> None:
+        """optimized: build sessions from the bundle's saved optimized graphs when this onnxruntime made
+        them ('auto', else the source graphs; `self.sources.note` says why), 'require' them (BundleError
+        otherwise) or never use them ('off'); see runtime.optimized."""
         self.providers = tuple(providers)
         if not self.providers:
             raise ValueError("providers must name at least one execution provider")
@@ -168,7 +173,12 @@ class StageRunner:
         self.device = device_for(self.providers)
         self.stages = stage_table(bundle)
         options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
-        self.sessions = {name: _session(spec, options, self.providers) for name, spec in bundle.graphs.items()}
+        self.sources = session_sources(bundle, self.providers, optimized)
+        options.graph_optimization_level = ort_level(self.sources.level)
+        graph_files = {name: spec.file.rel for name, spec in (bundle.optimized or {}).items()} \
+            if self.sources.optimized else {name: spec.file.rel for name, spec in bundle.graphs.items()}
+        self.sessions = {name: _session(graph_files[name], source, options, self.providers)
+                         for name, source in self.sources.sources.items()}
         self.store = ValueStore(self.device)
         for stage in self.stages.values():
             graph = bundle.graphs[stage.graph]
