@@ -174,7 +174,10 @@ def _soak(args) -> int:
 def _cold_start(args) -> int:
     from bench.cold_start import cold_start, format_cold_start
 
-    result = cold_start(args.bundle, runs=args.frames, threads=1)
+    trust = [a for k in args.trusted_key for a in ("--trusted-key", k)] + (["--allow-unsigned"] if args.allow_unsigned else [])
+    if args.release_state:
+        trust += ["--release-state", args.release_state]
+    result = cold_start(args.bundle, runs=args.frames, threads=1, trust_argv=tuple(trust))
     print(f"bundle {args.bundle}  1 onnxruntime thread per process\n" + format_cold_start(result))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps({"bundle": args.bundle, "cold_start": result}, indent=1) + "\n")

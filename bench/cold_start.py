@@ -49,11 +49,12 @@ def time_first_result(argv: list[str], env: dict | None = None, cwd=None, timeou
 
 
 def cold_start(bundle, runs: int = 3, threads: int | None = 1, image=EXAMPLE_IMAGE,
-               variants: dict | None = None) -> dict:
+               variants: dict | None = None, trust_argv: tuple = ()) -> dict:
     """{variant: {"runs": [...], "median_first_result_s": s}} and 'ratio' = source / optimized medians.
 
     variants: name -> {"argv": [...]} (a full command line) or {"extra": [...]} (options after the
-    standard plan command line); default VARIANTS. Environment: this one, with OMP_NUM_THREADS=1.
+    standard plan command line); default VARIANTS. trust_argv: the plan command's trust options
+    (e.g. ["--trusted-key", PUB] or ["--allow-unsigned"]). Environment: this one, with OMP_NUM_THREADS=1.
     """
     variants = variants or {name: {"extra": extra} for name, extra in VARIANTS.items()}
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -61,7 +62,7 @@ def cold_start(bundle, runs: int = 3, threads: int | None = 1, image=EXAMPLE_IMA
     out: dict = {name: {"runs": []} for name in variants}
     for _ in range(runs):
         for name, spec in variants.items():
-            argv = spec.get("argv") or plan_argv(bundle, image, threads, list(spec.get("extra", [])))
+            argv = spec.get("argv") or plan_argv(bundle, image, threads, list(spec.get("extra", [])) + list(trust_argv))
             out[name]["runs"].append(time_first_result(argv, env=spec.get("env", env), cwd=spec.get("cwd", REPO)))
     for name in variants:
         out[name]["median_first_result_s"] = statistics.median(r["first_result_s"] for r in out[name]["runs"])

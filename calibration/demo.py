@@ -179,7 +179,7 @@ def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str,
     return text
 
 
-def _summary(out: Path, traces: Path, rows, bundle: Path) -> None:
+def _summary(out: Path, traces: Path, rows, bundle: Path, trusted_key: Path) -> None:
     """The paper-style table with the reference trajectories on the same scenes, a legend line per column
     and a conclusion computed from the numbers."""
     import json
@@ -194,8 +194,9 @@ def _summary(out: Path, traces: Path, rows, bundle: Path) -> None:
 
     scored = load_scored_trace(traces)
     table = build_table(scored, [])
-    provenance = load_bundle(bundle).manifest["eta"]["provenance"]
-    eta = float(load_bundle(bundle).eta)
+    loaded = load_bundle(bundle, trusted_keys=[trusted_key])
+    provenance = loaded.manifest["eta"]["provenance"]
+    eta = float(loaded.eta)
     chosen = replay_adaptive(scored.trace, scored.scores, math.inf if eta > 100 else eta)
     budget = provenance.get("budget_ms")
     stat = provenance.get("statistic") or "mean"
@@ -288,7 +289,7 @@ def run(args) -> int:
     rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads, pub)
     _plans_picture(rows, out / "plans.png")
     _banner("summary")
-    _summary(out, traces, rows, bundle)
+    _summary(out, traces, rows, bundle, trusted_key)
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))
     return 0 if mismatches == 0 else 1

@@ -50,7 +50,7 @@ def _frame():
 
 
 def test_manifest_records_version_hashes_and_source_binding(optimized_bundle):
-    bundle = load_bundle(optimized_bundle)
+    bundle = load_bundle(optimized_bundle, allow_unsigned=True)
     section = bundle.manifest["optimized"]
     assert section["onnxruntime"] == ort.__version__ and section["load_level"] == "disable_all"
     assert set(bundle.optimized) == set(bundle.graphs)
@@ -62,7 +62,7 @@ def test_manifest_records_version_hashes_and_source_binding(optimized_bundle):
 
 
 def test_runtime_uses_them_and_plans_like_the_source_graphs(optimized_bundle):
-    bundle = load_bundle(optimized_bundle)
+    bundle = load_bundle(optimized_bundle, allow_unsigned=True)
     fast = Runtime(bundle, intra_op_threads=1)
     slow = Runtime(bundle, intra_op_threads=1, optimized="off")
     assert fast.runner.sources.optimized and fast.runner.sources.level == "disable_all"
@@ -80,7 +80,7 @@ def test_other_onnxruntime_version_falls_back_or_refuses(optimized_bundle, tmp_p
         m["optimized"]["onnxruntime"] = "1.0.0"
 
     root = _edited_copy(optimized_bundle, tmp_path / "b", older)
-    bundle = load_bundle(root)
+    bundle = load_bundle(root, allow_unsigned=True)
     runtime = Runtime(bundle, intra_op_threads=1)
     assert not runtime.runner.sources.optimized
     assert "onnxruntime 1.0.0" in runtime.runner.sources.note and ort.__version__ in runtime.runner.sources.note
@@ -90,7 +90,7 @@ def test_other_onnxruntime_version_falls_back_or_refuses(optimized_bundle, tmp_p
     proc = subprocess.run([sys.executable, "-m", "awam", "preoptimize", root], cwd=REPO, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert Runtime(load_bundle(root), intra_op_threads=1, optimized="require").runner.sources.optimized
+    assert Runtime(load_bundle(root, allow_unsigned=True), intra_op_threads=1, optimized="require").runner.sources.optimized
 
 
 def test_stale_or_tampered_optimized_graphs_are_refused(optimized_bundle, tmp_path):
@@ -98,25 +98,25 @@ def test_stale_or_tampered_optimized_graphs_are_refused(optimized_bundle, tmp_pa
         m["optimized"]["graphs"]["head_5"]["source_sha256"] = "0" * 64
 
     with pytest.raises(BundleError, match="stale optimized graph"):
-        load_bundle(_edited_copy(optimized_bundle, tmp_path / "stale", stale))
+        load_bundle(_edited_copy(optimized_bundle, tmp_path / "stale", stale), allow_unsigned=True)
     root = _edited_copy(optimized_bundle, tmp_path / "tampered", lambda m: None)
     path = os.path.join(root, OPTIMIZED_DIR, "head_9.onnx")
     raw = bytearray(open(path, "rb").read())
     raw[-1] ^= 1
     open(path, "wb").write(bytes(raw))
     with pytest.raises(BundleError, match="head_9.onnx: sha256"):
-        load_bundle(root)
+        load_bundle(root, allow_unsigned=True)
 
     def missing_graph(m):
         del m["optimized"]["graphs"]["head_9"]
 
     with pytest.raises(BundleError, match="optimized.graphs"):
-        load_bundle(_edited_copy(optimized_bundle, tmp_path / "missing", missing_graph))
+        load_bundle(_edited_copy(optimized_bundle, tmp_path / "missing", missing_graph), allow_unsigned=True)
 
 
 def test_runtime_import_path_does_not_import_onnx(optimized_bundle):
     code = ("import sys\nfrom runtime.bundle import load_bundle\nfrom runtime.planner import Runtime\n"
-            f"Runtime(load_bundle({optimized_bundle!r}), intra_op_threads=1)\n"
+            f"Runtime(load_bundle({optimized_bundle!r}, allow_unsigned=True), intra_op_threads=1)\n"
             "import awam.cli, runtime.cli\n"
             "print(sorted(m for m in sys.modules if m == 'onnx' or m.startswith('onnx.') and m != 'onnx.onnx_ml_pb2'))\n")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -127,7 +127,7 @@ def test_runtime_import_path_does_not_import_onnx(optimized_bundle):
 def test_cold_start_bench_runs_both_variants_in_fresh_processes(optimized_bundle):
     from bench.cold_start import cold_start, format_cold_start
 
-    result = cold_start(optimized_bundle, runs=1)
+    result = cold_start(optimized_bundle, runs=1, trust_argv=("--allow-unsigned",))
     assert result["optimized"]["runs"][0]["startup_ms"]["sessions_from"] == "saved optimized graphs"
     assert result["source"]["runs"][0]["startup_ms"]["sessions_from"] == "source graphs"
     assert all(r["first_result_s"] <= r["exit_s"] for v in ("optimized", "source") for r in result[v]["runs"])

@@ -178,7 +178,7 @@ def test_fixture_replay_passes_and_catches_a_changed_reference(bundle_dir, tmp_p
 
 
 def test_real_tiny_export_plans_in_every_mode(tiny_bundle, frame):
-    rt = Runtime(load_bundle(tiny_bundle), intra_op_threads=2)  # the session's shared tiny export
+    rt = Runtime(load_bundle(tiny_bundle, allow_unsigned=True), intra_op_threads=2)  # the session's shared tiny export
     trace = rt.plan(*frame, seed=0, mode="trace")
     assert [a.exit for a in trace.attempts] == list(rt.bundle.exits)
     assert all(np.all(np.isfinite(a.trajectory)) for a in trace.attempts)
