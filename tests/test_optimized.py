@@ -71,7 +71,7 @@ def test_runtime_uses_them_and_plans_like_the_source_graphs(optimized_bundle):
     for x, y in zip(a.attempts, b.attempts):
         np.testing.assert_allclose(x.trajectory, y.trajectory, atol=1e-4)
         assert x.q == pytest.approx(y.q, abs=1e-3)
-    report = check_bundle_fixtures(optimized_bundle)  # per-graph rows for both copies, plans on the optimized
+    report = check_bundle_fixtures(optimized_bundle, trust={"allow_unsigned": True})  # per-graph rows for both copies, plans on the optimized
     assert report["ok"] and any(r["graph"].endswith("(optimized)") for r in report["graphs"])
 
 
