@@ -61,7 +61,9 @@ class ImageEncoderGraph(nn.Module):
         super().__init__()
         if model.image_encoder is None:
             raise ValueError(f"preset '{model.cfg.name}': {model.image_encoder_missing}")
-        self.image_encoder = model.image_encoder
+        encoder = model.image_encoder
+        # the Wan2.2 VAE exports its single-image 2-D reduction (2-D weight copies only, reference §6.5)
+        self.image_encoder = encoder.single_frame_encoder() if hasattr(encoder, "single_frame_encoder") else encoder
 
     def forward(self, image):
         return self.image_encoder(image)

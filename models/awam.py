@@ -2,8 +2,9 @@
 
 State-dict prefixes: `backbone.`, `image_encoder.`, `text_encoder.`, `heads.N.` (N = exit index, in the
 order of cfg.exits) and `scorer.`. The real preset's text encoder (umT5-XXL) is external, so
-`text_encoder` is None there and the prologue takes text features directly; its image encoder (the Wan2.2
-VAE) is not built yet, so `image_encoder` is None and `image_encoder_missing` says why.
+`text_encoder` is None there and the prologue takes text features directly; its image encoder is the
+Wan2.2 VAE (models/wan_vae.py, keys `image_encoder.encoder.*`, `.conv1.*`, `.conv2.*`, `.decoder.*`).
+`image_encoder_missing` says why when a kind cannot be built.
 """
 from __future__ import annotations
 

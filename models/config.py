@@ -68,11 +68,16 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class ImageEncoderConfig:
-    """Single-frame encoder. kind 'tiny-conv' (stride-16 conv stand-in) or 'wan2.2-vae' (not built yet)."""
+    """Single-frame encoder. kind 'tiny-conv' (stride-16 conv stand-in) or 'wan2.2-vae' (models/wan_vae.py).
+
+    channels: the four stage widths (tiny-conv), or the Wan2.2 VAE encoder's dim * dim_mult (160, 320, 640,
+    640 for TI2V-5B). decoder_dim: the Wan2.2 VAE decoder's base width dec_dim (unused by tiny-conv).
+    """
 
     kind: str
     z_dim: int
     channels: tuple[int, ...] = (16, 32, 48, 64)
+    decoder_dim: int = 256
 
 
 @dataclass(frozen=True)
@@ -258,7 +263,8 @@ def wan22_ti2v_5b() -> AWAMConfig:
         backbone=BackboneConfig(dim=3072, ffn_dim=14336, num_heads=24, num_layers=30, in_dim=48, out_dim=48,
                                 text_len=512, text_dim=4096, freq_dim=256, eps=1e-6),
         camera=CameraConfig(width=1280, height=704),
-        image_encoder=ImageEncoderConfig(kind="wan2.2-vae", z_dim=48),
+        image_encoder=ImageEncoderConfig(kind="wan2.2-vae", z_dim=48, channels=(160, 320, 640, 640),
+                                         decoder_dim=256),
         text=TextConfig(kind="umt5-xxl", n_tokens=512),
         head=HeadConfig(),
         scorer=ScorerConfig(width=840, height=476),

@@ -3,8 +3,8 @@
 encode: RGB [B, 3, H, W] (or [B, 3, 1, H, W]) in [-1, 1] -> normalised latent [B, z, 1, H/16, W/16],
 z = (mu - latent_mean) / latent_std with per-channel statistics. decode inverts the normalisation and maps
 a latent [B, z, 1, h, w] back to RGB [B, 3, 1, 16h, 16w] (for the video objective). For `tiny` the network
-is a stride-16 conv stand-in; the real Wan2.2 VAE encoder (kind 'wan2.2-vae') slots in behind
-`build_image_encoder` with the same two methods.
+is a stride-16 conv stand-in; the real Wan2.2 VAE (kind 'wan2.2-vae', models/wan_vae.py) has the same two
+methods, and its exported graph is `single_frame_encoder()` (the 2-D reduction with its own weights).
 """
 from __future__ import annotations
 
@@ -63,12 +63,11 @@ class TinyImageEncoder(nn.Module):
 
 
 def build_image_encoder(cfg: AWAMConfig) -> nn.Module:
-    """The image encoder of a preset: 'tiny-conv' -> TinyImageEncoder; 'wan2.2-vae' not built yet."""
+    """The image encoder of a preset: 'tiny-conv' -> TinyImageEncoder; 'wan2.2-vae' -> models.wan_vae.Wan22VAE."""
     kind = cfg.image_encoder.kind
     if kind == "tiny-conv":
         return TinyImageEncoder(cfg.image_encoder, cfg.camera)
     if kind == "wan2.2-vae":
-        raise NotImplementedError(
-            "image encoder 'wan2.2-vae' is not implemented yet: port the single-frame 2-D reduction of the "
-            "Wan2.2 VAE encoder (reference wan22_ti2v5b.md §6.5) with the TinyImageEncoder.encode interface")
+        from models.wan_vae import Wan22VAE
+        return Wan22VAE(cfg.image_encoder)
     raise ValueError(f"unknown image encoder kind '{kind}' (known: tiny-conv, wan2.2-vae)")

@@ -59,6 +59,9 @@ def test_refuses_bad_shapes(encoder):
         encoder.decode(torch.zeros(1, 3, 1, 4, 4))
 
 
-def test_real_preset_encoder_is_announced_not_built():
-    with pytest.raises(NotImplementedError, match="wan2.2-vae"):
-        build_image_encoder(wan22_ti2v_5b())
+def test_real_preset_builds_the_wan22_vae():
+    from models.wan_vae import Wan22VAE
+
+    with torch.device("meta"):
+        vae = build_image_encoder(wan22_ti2v_5b())
+    assert isinstance(vae, Wan22VAE) and vae.z_dim == 48

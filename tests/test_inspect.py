@@ -53,7 +53,9 @@ def test_tiny_counts_state_dict_and_checkpoint(tmp_path):
 
 def test_missing_component_and_bad_target_are_clear_errors(tmp_path):
     vae = _inspect("wan2.2-ti2v-5b", "--state-dict", "image_encoder")
-    assert vae.returncode == 1 and "not implemented yet" in vae.stderr and not vae.stdout
+    assert vae.returncode == 0 and vae.stdout == _table("wan22_vae_full_state_dict.tsv")
+    text = _inspect("wan2.2-ti2v-5b", "--state-dict", "text_encoder")
+    assert text.returncode == 1 and "external" in text.stderr and not text.stdout
     bad = _inspect("no-such-preset")
     assert bad.returncode == 2 and "neither a preset" in bad.stderr
     junk = tmp_path / "junk.safetensors"
