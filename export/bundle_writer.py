@@ -1,6 +1,8 @@
-"""Write a bundle directory (docs/bundle.md): graphs, manifest.json, fixtures.
+"""Write a bundle directory (docs/bundle.md): graphs, the text-context table, manifest.json, fixtures.
 
-`write_bundle(model, out_dir, source=...)` exports every graph of `export.graphs.build_graphs(model)`,
+`write_bundle(model, out_dir, source=...)` writes the caption -> text-context table (export.text_table:
+every caption encoded once; the model's own text encoder, or `text_table` for an external one), exports
+every graph of `export.graphs.build_graphs(model)`,
 reads each file's IO signature, sha256 and size back from disk, records fixtures (per-graph PyTorch
 inputs/outputs on fixture frame 0; end-to-end reference plans in every mode on each fixture frame),
 signs the manifest, and finally loads the result with `runtime.bundle.load_bundle`, so a bundle that the
@@ -25,6 +27,7 @@ from export.onnx_export import (DEFAULT_EXTERNAL_THRESHOLD_BYTES, DEFAULT_OPSET,
 from export.reference import (Frame, frame_plan_cases, graph_cases, plan_cases, preprocessing_spec, random_frame,
                               reference_plan)
 from export.out_dir import BundleWriteError, check_out_dir
+from export.text_table import CaptionTable, check_table, model_caption_table, write_table
 from runtime.manifest import FORMAT, SCHEMA_VERSION, sign
 
 FIXTURES_FORMAT = "adaptive-wam-fixtures"
@@ -32,7 +35,6 @@ FIXTURE_SEED_BASE = 0
 """Fixture frame k uses noise/frame seed FIXTURE_SEED_BASE + k (verify's fresh seeds start at 1000)."""
 
 TOLERANCES = {
-    "text_encoder": {"atol": 1e-4, "rtol": 1e-4},
     "image_encoder": {"atol": 1e-4, "rtol": 1e-4},
     "prologue": {"atol": 1e-4, "rtol": 1e-4},
     "segment": {"atol": 1e-4, "rtol": 1e-4},
@@ -91,7 +93,7 @@ def prepare_out_dir(out_dir: Path) -> None:
     """Create `out_dir`, or empty an existing bundle's own entries; refuse a non-empty non-bundle dir."""
     out_dir = Path(out_dir)
     if check_out_dir(out_dir):
-        for entry in ("graphs", "fixtures"):
+        for entry in ("graphs", "fixtures", "text"):
             if (out_dir / entry).is_symlink():
                 raise BundleWriteError(f"{out_dir / entry}: is a symbolic link; refusing to clear it")
             shutil.rmtree(out_dir / entry, ignore_errors=True)
@@ -142,13 +144,15 @@ def _progress(stream, done: int, total: int, label: str, start: float) -> None:
 
 def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
                  external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
-                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
+                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr,
+                 text_table: CaptionTable | None = None) -> BundleSummary:
     """Export `model` (an AdaptiveWAM) to a bundle at `out_dir` and return what was written.
 
     source: the manifest's model.source ('checkpoint <sha256>' or 'random-init:PRESET:SEED').
     eta: the default threshold (provenance 'default'). fixture_frames: K seeded frames for the end-to-end
     fixtures (0 records per-graph fixtures only). external: 'auto' (external data above the threshold),
-    'always' or 'never'.
+    'always' or 'never'. text_table: the caption table (required when the model's text encoder is
+    external, e.g. umT5-XXL; otherwise built from the model's text encoder).
     """
     start = time.monotonic()
     out_dir = Path(out_dir)
@@ -159,9 +163,12 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     prepare_out_dir(out_dir)
     root = out_dir.resolve()
     cfg = model.cfg
+    if text_table is None:
+        text_table = model_caption_table(model)
+    text_table = check_table(text_table, cfg, "text table")
     graphs = build_graphs(model)
     frames = [random_frame(cfg, FIXTURE_SEED_BASE + k) for k in range(max(fixture_frames, 1))]
-    cases = graph_cases(graphs, cfg, frames[0])
+    cases = graph_cases(graphs, cfg, frames[0], text_table)
     e2e = plan_cases(cfg.exits, eta) if fixture_frames else []
     total = len(graphs) + len(frames[:fixture_frames]) * (len(e2e) + 1) + 1
     done = 0
@@ -201,9 +208,10 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
         "gamma": {"multiplicative": list(cfg.gamma.multiplicative),
                   "weighted": [[name, float(w)] for name, w in cfg.gamma.weighted]},
         "preprocessing": preprocessing_spec(cfg),
-        "text": {"graph": "text_encoder", "n_tokens": cfg.text.n_tokens, "tokenizer": "awam-words-v1",
-                 "caption": {"speed_bands_mps": [float(b) for b in cfg.caption_speed_bands_mps],
-                             "turn_threshold_m": float(cfg.caption_turn_threshold_m)}},
+        "text": write_table(root, text_table, cfg.text.n_tokens,
+                            {"speed_bands_mps": [float(b) for b in cfg.caption_speed_bands_mps],
+                             "turn_threshold_m": float(cfg.caption_turn_threshold_m),
+                             "max_speed_mps": float(cfg.caption_max_speed_mps)}),
         "graphs": entries,
         "opset": opset,
         "producer": _producer(),
@@ -224,10 +232,10 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
                  **{f"out/{k}": v for k, v in outputs.items()})
         index["graphs"][name] = rel
     for k, frame in enumerate(frames[:fixture_frames]):
-        for case in frame_plan_cases(model, frame, e2e):
+        for case in frame_plan_cases(model, frame, e2e, text_table):
             _progress(progress_stream, done, total, f"plan frame {k} {case.name}", start)
             rel = f"fixtures/plan_{len(index['plans']):03d}.npz"
-            write_plan_fixture(root / rel, frame, reference_plan(model, frame, case))
+            write_plan_fixture(root / rel, frame, reference_plan(model, frame, case, text_table))
             index["plans"].append({"name": f"frame{k} {case.name}", "file": rel, "mode": case.mode,
                                    "eta": case.eta, "exit": case.exit, "seed": frame.seed})
             done += 1

@@ -38,6 +38,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="default Q threshold in points, provenance 'default' (default: 90)")
     parser.add_argument("--fixtures", type=int, default=2, metavar="K",
                         help="seeded frames for end-to-end fixtures, every mode each (default: 2)")
+    parser.add_argument("--text-table", metavar="FILE.npz",
+                        help="precomputed caption -> text-context table (awam text-table); required for a "
+                             "preset whose text encoder is external (umT5-XXL), else the model's own encoder "
+                             "encodes every caption")
     parser.add_argument("--external-data", choices=("auto", "always", "never"), default="auto",
                         help="ONNX external data: above --external-threshold-mb (auto), for every graph, "
                              "or never (default: auto)")
@@ -83,8 +87,12 @@ def run(args) -> int:
     threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
         else int(args.external_threshold_mb * 2**20)
     try:
+        from export.text_table import load_table_file
+
+        table = load_table_file(args.text_table) if args.text_table else None
         summary = write_bundle(model, args.out, source=source, eta=args.eta, fixture_frames=args.fixtures,
-                               external=args.external_data, external_threshold_bytes=threshold)
+                               external=args.external_data, external_threshold_bytes=threshold,
+                               text_table=table)
     except (BundleWriteError, ValueError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2

@@ -41,19 +41,6 @@ def token_grid(cfg: AWAMConfig) -> tuple[int, int, int]:
     return cfg.camera.latent_frames // pt, h // ph, w // pw
 
 
-class TextEncoderGraph(nn.Module):
-    """token_ids int64 [1, n] -> text_context f32 [1, n, text_dim] (zero rows at pads)."""
-
-    def __init__(self, model: AdaptiveWAM):
-        super().__init__()
-        if model.text_encoder is None:
-            raise ValueError(f"preset '{model.cfg.name}' has an external text encoder; no text_encoder graph")
-        self.text_encoder = model.text_encoder
-
-    def forward(self, token_ids):
-        return self.text_encoder(token_ids)
-
-
 class ImageEncoderGraph(nn.Module):
     """image f32 [1, 3, Hc, Wc] in [-1, 1] -> latent f32 [1, z, 1, h, w] (normalised)."""
 
@@ -187,13 +174,12 @@ class GraphSpec:
 
 
 def build_graphs(model: AdaptiveWAM) -> list[GraphSpec]:
-    """Every graph of the bundle for `model`, in run order: text, image encoder, prologue, scorer image,
-    then per exit its segment and head, then the trajectory scorer. The model is put in eval mode."""
+    """Every graph of the bundle for `model`, in run order: image encoder, prologue, scorer image, then per
+    exit its segment and head, then the trajectory scorer (the text path is a table, export.text_table).
+    The model is put in eval mode."""
     model = model.eval()
     cfg = model.cfg
     graphs = []
-    if model.text_encoder is not None:
-        graphs.append(GraphSpec("text_encoder", "text_encoder", TextEncoderGraph(model)))
     graphs.append(GraphSpec("image_encoder", "image_encoder", ImageEncoderGraph(model)))
     graphs.append(GraphSpec("prologue", "prologue", PrologueGraph(model)))
     graphs.append(GraphSpec("scorer_image", "scorer_image", ScorerImageGraph(model)))

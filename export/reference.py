@@ -6,8 +6,9 @@ A model source is either a checkpoint path or `random-init:PRESET:SEED` (the wei
 A frame is what the runtime receives: a uint8 RGB image of any size, the ego history [4, 7] and the
 one-hot command [4] (docs/contracts.md), plus the noise seed of `runtime.noise.draw_plan_noise`. From a
 frame, `graph_cases` runs the bundle's wrapper graphs in PyTorch in run order and records every graph's
-inputs and outputs (realistic hidden states for the segments and heads); `reference_plans` runs the
-reference planner (models.planner.plan) in every mode on it.
+inputs and outputs (realistic hidden states for the segments and heads; the prologue's text_context is
+the caption's row of the text table, zero-padded); `reference_plans` runs the reference planner
+(models.planner.plan) in every mode on it.
 """
 from __future__ import annotations
 
@@ -115,25 +116,34 @@ def random_frame(cfg, seed: int) -> Frame:
 
 def frame_inputs(cfg, frame: Frame) -> dict[str, np.ndarray]:
     """Everything the graphs read for one frame, as the runtime builds it: 'backbone_image', 'scorer_image'
-    (runtime.preprocess), 'token_ids' [1, n] (runtime.text), 'ego_status' [1, 8], 'history' [1, 12], and the
-    noise arrays of runtime.noise.draw_plan_noise."""
+    (runtime.preprocess), 'caption' (str) and its 'token_ids' [1, n] (runtime.text), 'ego_status' [1, 8],
+    'history' [1, 12], and the noise arrays of runtime.noise.draw_plan_noise."""
     from models.planner import head_inputs
 
     config = cfg.to_dict()
     backbone_image, scorer_image = preprocess(frame.image, preprocessing_spec(cfg))
     caption = build_caption(frame.ego_history, config)
     ego_status, history = head_inputs(frame.ego_history, frame.command)
-    out = {"backbone_image": backbone_image, "scorer_image": scorer_image,
+    out = {"backbone_image": backbone_image, "scorer_image": scorer_image, "caption": caption,
            "token_ids": tokenize(caption, cfg.text.n_tokens)[None], "ego_status": ego_status[None],
            "history": history[None]}
     out.update(draw_plan_noise(config, frame.seed))
     return out
 
 
-def graph_cases(graphs, cfg, frame: Frame) -> dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+def text_context(table, caption: str, n_tokens: int) -> np.ndarray:
+    """float32 [1, n_tokens, text_dim]: the caption's table row zero-padded, as the runtime writes it.
+    `table` has lookup(caption) -> [R, text_dim] (export.text_table.CaptionTable, runtime TextContexts)."""
+    rows = np.asarray(table.lookup(caption), dtype=np.float32)
+    out = np.zeros((1, n_tokens, rows.shape[1]), dtype=np.float32)
+    out[0, :rows.shape[0]] = rows
+    return out
+
+
+def graph_cases(graphs, cfg, frame: Frame, table) -> dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
     """Run every wrapper graph (export.graphs.build_graphs output) in PyTorch on one frame, chained as the
     runtime chains them -> {graph name: (inputs, outputs)} as float32/int64 numpy arrays (batch 1;
-    scorer_traj gets the trajectories of every exit, N = number of exits)."""
+    scorer_traj gets the trajectories of every exit, N = number of exits). `table`: the text contexts."""
     specs = {g.name: g for g in graphs}
     x = frame_inputs(cfg, frame)
     cases = {}
@@ -144,12 +154,9 @@ def graph_cases(graphs, cfg, frame: Frame) -> dict[str, tuple[dict[str, np.ndarr
         cases[name] = ({k: np.asarray(v) for k, v in inputs.items()}, outputs)
         return outputs
 
-    if "text_encoder" in specs:
-        text_context = run("text_encoder", {"token_ids": x["token_ids"]})["text_context"]
-    else:
-        raise ValueError("bundles without a text_encoder graph (external text encoders) are not supported yet")
     latent = run("image_encoder", {"image": x["backbone_image"]})["latent"]
-    prologue = run("prologue", {"latent": latent, "video_noise": x["video_noise"], "text_context": text_context})
+    prologue = run("prologue", {"latent": latent, "video_noise": x["video_noise"],
+                                "text_context": text_context(table, x["caption"], cfg.text.n_tokens)})
     feature = run("scorer_image", {"image": x["scorer_image"]})["image_feature"]
     hidden, previous, trajectories = prologue["hidden"], 0, []
     for exit_block in cfg.exits:
@@ -204,23 +211,31 @@ def stopping_eta(trace_qs, margin: float = 0.01) -> float | None:
     return round((low + high) / 2, 3)
 
 
-def frame_plan_cases(model, frame: Frame, cases: list[PlanCase]) -> list[PlanCase]:
+def frame_plan_cases(model, frame: Frame, cases: list[PlanCase], table=None) -> list[PlanCase]:
     """`cases` plus, when the frame's trace allows one, adaptive at a `stopping_eta` (stops mid-way)."""
-    eta = stopping_eta([a.q for a in reference_plan(model, frame, PlanCase("trace")).attempts])
+    eta = stopping_eta([a.q for a in reference_plan(model, frame, PlanCase("trace"), table).attempts])
     if eta is None or any(c.mode == "adaptive" and c.eta == eta for c in cases):
         return list(cases)
     return list(cases) + [PlanCase("adaptive", eta=eta)]
 
 
-def reference_plan(model, frame: Frame, case: PlanCase):
-    """models.planner.plan on a frame preprocessed exactly as the runtime does -> models.planner.PlanResult."""
+def reference_plan(model, frame: Frame, case: PlanCase, table=None):
+    """models.planner.plan on a frame preprocessed exactly as the runtime does -> models.planner.PlanResult.
+
+    The text context comes from the model's own text encoder (so the runtime's table path is compared
+    with the live encoder), or from `table` when the model has none (umT5-XXL is external)."""
     from models.planner import PlanInputs, plan
 
     cfg = model.cfg
     x = frame_inputs(cfg, frame)
+    context = None
+    if model.text_encoder is None:
+        if table is None:
+            raise ValueError(f"preset '{cfg.name}' has an external text encoder: reference_plan needs the text table")
+        context = torch.from_numpy(text_context(table, x["caption"], cfg.text.n_tokens))
     inputs = PlanInputs(backbone_image=torch.from_numpy(x["backbone_image"]),
                         scorer_image=torch.from_numpy(x["scorer_image"]),
                         token_ids=torch.from_numpy(x["token_ids"]), ego_history=frame.ego_history,
-                        command=frame.command)
+                        command=frame.command, text_context=context)
     noise = draw_plan_noise(cfg.to_dict(), frame.seed)
     return plan(model, inputs, noise, mode=case.mode, eta=case.eta, exit=case.exit)

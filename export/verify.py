@@ -6,6 +6,10 @@ max abs, max rel (PyTorch is the denominator), mean abs, p99 |d|, cosine similar
 that would pass at the manifest's rtol. An output passes when it has the PyTorch shape, is finite, and
 every element has |ort - torch| <= atol + rtol * |torch| with the manifest's per-graph tolerance.
 
+Text contexts: when the model has its own text encoder, every caption of the bundle's table is encoded
+again and compared with the table (row 'text_contexts' / 'contexts', tolerance 1e-4 abs + 1e-4 rel); the
+end-to-end plans below then compare the runtime's table path with the live encoder.
+
 End to end (models.planner.plan against runtime.planner.Runtime.plan on the fixture frames and the fresh
 frames, in every mode: adaptive at several eta, fixed at each exit, full, trace): trajectory
 displacement in metres (xy, every exit both attempted, and the returned trajectory), Q difference in
@@ -122,6 +126,28 @@ def compare_graphs(bundle, graphs, cases_list, providers=("CPUExecutionProvider"
     return [stats[k].to_dict() for k in sorted(stats)]
 
 
+TEXT_CONTEXT_TOLERANCE = {"atol": 1e-4, "rtol": 1e-4}
+
+
+def compare_text_contexts(bundle, model) -> list[dict]:
+    """The bundle's text table against the model's text encoder re-run on every caption ([] when the
+    model's encoder is external: the table is then the only source)."""
+    from export.text_table import model_caption_table
+
+    if model.text_encoder is None:
+        return []
+    table = bundle.text
+    ours = model_caption_table(model)
+    row = OutputStats("text_contexts", "contexts", **TEXT_CONTEXT_TOLERANCE)
+    if list(ours.captions) != list(table.captions):
+        row.ok, row.problem = False, f"{len(table.captions)} captions != the model's {len(ours.captions)}"
+        return [row.to_dict()]
+    rows = max(ours.contexts.shape[1], table.rows)
+    pad = lambda a: np.pad(a, ((0, 0), (0, rows - a.shape[1]), (0, 0)))  # noqa: E731
+    row.add(pad(np.asarray(table.contexts)), pad(ours.contexts))
+    return [row.to_dict()]
+
+
 # --------------------------------------------------------------------------------------------------------
 # End to end
 # --------------------------------------------------------------------------------------------------------
@@ -231,8 +257,8 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
         done += 1
 
     tick("graphs")
-    cases_list = [_fixture_graph_cases(bundle)] + [graph_cases(graphs, cfg, f) for f in fresh]
-    graph_rows = compare_graphs(bundle, graphs, cases_list, providers)
+    cases_list = [_fixture_graph_cases(bundle)] + [graph_cases(graphs, cfg, f, bundle.text) for f in fresh]
+    graph_rows = compare_graphs(bundle, graphs, cases_list, providers) + compare_text_contexts(bundle, model)
 
     runtime = Runtime(bundle, providers=providers)
     cases = plan_cases(cfg.exits, bundle.eta, DEFAULT_ETAS if etas is None else etas)
@@ -240,8 +266,8 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     for origin, frames in (("fixture", fixture_frames), ("fresh", fresh)):
         for frame in frames:
             tick(f"frame seed {frame.seed}")
-            for case in frame_plan_cases(model, frame, cases):
-                reference = reference_plan(model, frame, case)
+            for case in frame_plan_cases(model, frame, cases, bundle.text):
+                reference = reference_plan(model, frame, case, bundle.text)
                 ours = runtime.plan(frame.image, frame.ego_history, frame.command, seed=frame.seed,
                                     mode=case.mode, eta=case.eta, exit=case.exit)
                 row = compare_plan(reference, ours, case, traj_tol_m, q_tol)

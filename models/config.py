@@ -181,6 +181,8 @@ class AWAMConfig:
     gamma: GammaConfig = field(default_factory=GammaConfig)
     caption_speed_bands_mps: tuple[float, float, float] = (0.5, 3.0, 8.0)
     caption_turn_threshold_m: float = 0.3
+    caption_max_speed_mps: float = 40.0
+    """Printed caption speeds are clipped here, so the captions form a finite table (runtime.text)."""
 
     def __post_init__(self) -> None:
         exits = tuple(self.exits)

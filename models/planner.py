@@ -67,6 +67,9 @@ class PlanInputs:
     """[4, 7], docs/contracts.md frames."""
     command: np.ndarray
     """One-hot [4]: left, straight, right, unknown."""
+    text_context: torch.Tensor | None = None
+    """Text-encoder output [1, n, text_dim] to use instead of running the model's text encoder on
+    token_ids (a bundle's text table for a preset whose encoder is external)."""
 
 
 class Attempt(NamedTuple):
@@ -145,7 +148,7 @@ def plan(model, inputs: PlanInputs, noise: dict, mode: str = "adaptive", eta: fl
         return now
 
     t = clock()
-    text = model.text_features(inputs.token_ids)
+    text = inputs.text_context if inputs.text_context is not None else model.text_features(inputs.token_ids)
     t = lap("text", t)
     z0 = model.encode_image(inputs.backbone_image)
     t = lap("image_encoder", t)

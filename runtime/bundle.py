@@ -6,7 +6,9 @@ the bundle (relative, no '..', no symlink, link count 1), size and sha256 of the
 external-data file, the ONNX file parsed from the hashed bytes without loading external data, every
 EXTERNAL tensor's location (any depth) listed for that graph and within its file, standard operator
 domains only, the opset, and the graph's IO signature (names, dtypes, shapes incl. symbolic dims, compared
-as strings, never evaluated) equal to the manifest's. Any failure raises `BundleError` naming the file.
+as strings, never evaluated) equal to the manifest's; then the text-context table (runtime.text_table:
+path, size, sha256, header, shape, finite values, captions = every caption the builder produces, rows
+within the prologue's text_context). Any failure raises `BundleError` naming the file.
 """
 from __future__ import annotations
 
@@ -88,6 +90,8 @@ class Bundle:
     exits: tuple[int, ...]
     eta: float
     graphs: Mapping[str, GraphSpec]
+    text: "TextContexts | None" = None
+    """The validated caption -> text-context table (runtime.text_table.TextContexts)."""
 
     def config(self) -> dict:
         return json.loads(json.dumps(_thaw(self.manifest["model"]["config"])))
@@ -102,11 +106,6 @@ class Bundle:
 
     def head(self, index: int) -> GraphSpec:
         return self.graphs[manifest_schema.head_name(self.exits[index])]
-
-    @property
-    def text_graph(self) -> GraphSpec | None:
-        name = self.manifest["text"]["graph"]
-        return None if name is None else self.graphs[name]
 
 
 def _freeze(value):
@@ -257,8 +256,26 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
         raise BundleError(f"{MANIFEST}: manifest_sha256 {data['manifest_sha256']} does not match its content "
                           f"({digest}); the manifest was edited without re-signing")
     exits = tuple(data["exits"])
-    kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
+    kinds = manifest_schema.expected_graphs(list(exits))
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
+    text = _load_text(root, data, graphs)
     return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,
-                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs))
+                  eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs), text=text)
+
+
+def _load_text(root: str, data: dict, graphs: dict[str, GraphSpec]):
+    """The text-context table of manifest text.contexts, verified like a graph file, rows within the
+    prologue's text_context input."""
+    from runtime.text_table import load_text_contexts
+
+    spec = data["text"]["contexts"]
+    table_file, raw = _verified_file(root, spec["file"], spec["sha256"], spec["size"], "text.contexts",
+                                     keep_bytes=True)
+    table = load_text_contexts(raw, table_file.rel, spec, data["model"]["config"])
+    context = graphs["prologue"].input("text_context")
+    if context.dtype != "float32" or len(context.shape) != 3 or context.shape[2] != table.contexts.shape[2] \
+            or not isinstance(context.shape[1], int) or context.shape[1] < table.rows:
+        raise BundleError(f"{table_file.rel}: rows [{table.rows}, {table.contexts.shape[2]}] do not fit the "
+                          f"prologue's text_context {context.dtype}{list(context.shape)}")
+    return table

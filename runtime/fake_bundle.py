@@ -4,7 +4,8 @@ For tests of the runtime and its consumers on a machine without torch or before 
 graph is a few standard ONNX ops (built with onnx.helper) on seeded random weights, with the shapes the
 config implies, so loading, validation, chaining, routing and tampering are exercised on real
 onnxruntime sessions. The numbers mean nothing; each exit's head has its own weights, so Q differs by
-exit. `write_fake_bundle(out_dir, config_dict, seed)` returns the bundle directory.
+exit; the text-context table holds seeded random rows for every caption of the config.
+`write_fake_bundle(out_dir, config_dict, seed)` returns the bundle directory.
 """
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from runtime import manifest as manifest_schema
+from runtime.text import all_captions
+from runtime.text_table import FILE as TEXT_FILE, encode_npy
 
 OPSET = 18
 _F = TensorProto.FLOAT
@@ -63,14 +66,6 @@ def build_graphs(config: dict, seed: int = 0) -> dict[str, onnx.ModelProto]:
 
     i64 = lambda values: np.asarray(values, dtype=np.int64)  # noqa: E731
     graphs: dict[str, onnx.ModelProto] = {}
-    graphs["text_encoder"] = _model("text_encoder", [
-        helper.make_node("Cast", ["token_ids"], ["ids_f"], to=_F),
-        helper.make_node("Unsqueeze", ["ids_f", "axis2"], ["ids_3"]),
-        helper.make_node("Mul", ["ids_3", "w_text"], ["scaled"]),
-        helper.make_node("Sin", ["scaled"], ["text_context"]),
-    ], [_vi("token_ids", [1, s["n"]], TensorProto.INT64)], [_vi("text_context", [1, s["n"], s["text_dim"]])],
-        [_init("axis2", i64([2])), _init("w_text", w(1, 1, s["text_dim"], scale=1.0))])
-
     k = s["Hc"] // s["h"]
     graphs["image_encoder"] = _model("image_encoder", [
         helper.make_node("AveragePool", ["image"], ["pooled"], kernel_shape=[k, k], strides=[k, k]),
@@ -170,6 +165,27 @@ def write_manifest(root: str, manifest: dict) -> dict:
     return signed
 
 
+def write_fake_text_contexts(out_dir: str, config: dict, seed: int = 0) -> dict:
+    """text/contexts.npy with seeded rows for every caption (min(n, 12) rows each, the last one zero);
+    returns the manifest's text block."""
+    s = _sizes(config)
+    captions = all_captions(config)
+    rng = np.random.default_rng([seed, 7])
+    contexts = rng.standard_normal((len(captions), min(s["n"], 12), s["text_dim"])).astype(np.float32)
+    contexts[:, -1] = 0.0
+    os.makedirs(os.path.join(out_dir, os.path.dirname(TEXT_FILE)), exist_ok=True)
+    with open(os.path.join(out_dir, TEXT_FILE), "wb") as handle:
+        handle.write(encode_npy(contexts))
+    entry = file_entry(out_dir, TEXT_FILE)
+    entry.update(format=manifest_schema.TEXT_CONTEXTS_FORMAT, version=manifest_schema.TEXT_CONTEXTS_VERSION,
+                 dtype="float32", shape=list(contexts.shape), captions=captions)
+    return {"n_tokens": s["n"], "tokenizer": "awam-words-v1", "encoder": "fake",
+            "caption": {"speed_bands_mps": list(config["caption_speed_bands_mps"]),
+                        "turn_threshold_m": config["caption_turn_threshold_m"],
+                        "max_speed_mps": config.get("caption_max_speed_mps", 40.0)},
+            "contexts": entry}
+
+
 def write_fake_bundle(out_dir: str, config: dict, seed: int = 0, *, external_data: tuple[str, ...] = (),
                       eta: float = 50.0) -> str:
     """Write a bundle for `config` to out_dir (created); graphs named in `external_data` keep their
@@ -206,9 +222,7 @@ def write_fake_bundle(out_dir: str, config: dict, seed: int = 0, *, external_dat
             "scorer": {"width": scorer["width"], "height": scorer["height"], "color": "RGB",
                        "mean": list(scorer["mean"]), "std": list(scorer["std"]), "interpolation": "area"},
         },
-        "text": {"graph": "text_encoder", "n_tokens": config["text"]["n_tokens"], "tokenizer": "awam-words-v1",
-                 "caption": {"speed_bands_mps": list(config["caption_speed_bands_mps"]),
-                             "turn_threshold_m": config["caption_turn_threshold_m"]}},
+        "text": write_fake_text_contexts(out_dir, config, seed),
         "graphs": entries,
         "opset": OPSET,
         "producer": {"onnx": onnx.__version__, "adaptive_wam": "fake_bundle"},

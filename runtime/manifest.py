@@ -1,9 +1,10 @@
-"""manifest.json of a bundle (schema version 1, docs/bundle.md): parse, check the schema, sign.
+"""manifest.json of a bundle (schema version 2, docs/bundle.md): parse, check the schema, sign.
 
 `check_manifest(data)` returns a list of problems ("where: what"), empty when the manifest is valid. It
 checks types and required keys, the schema version, the exits against the model config, that the graph
-table holds exactly the graphs the exits imply, and that each graph's IO names are the contract names.
-It never evaluates a string from the manifest.
+table holds exactly the graphs the exits imply, that each graph's IO names are the contract names, and
+the text-context table entry (schema 2 replaced version 1's text_encoder graph with it). It never
+evaluates a string from the manifest.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import json
 import math
 import re
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 FORMAT = "adaptive-wam-bundle"
 MAX_MANIFEST_BYTES = 16 * 1024 * 1024
 ALLOWED_DTYPES = frozenset({"float32", "float16", "int64", "int32", "uint8", "bool"})
@@ -21,7 +22,6 @@ _DIM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_ +\-*/()]{0,63}$")
 
 # graph kind -> (input names, output names); docs/bundle.md "Graphs and their IO".
 GRAPH_IO = {
-    "text_encoder": (("token_ids",), ("text_context",)),
     "image_encoder": (("image",), ("latent",)),
     "prologue": (("latent", "video_noise", "text_context"), ("hidden", "e0", "context")),
     "segment": (("hidden", "e0", "context"), ("hidden_out",)),
@@ -39,12 +39,10 @@ def head_name(exit_block: int) -> str:
     return f"head_{exit_block}"
 
 
-def expected_graphs(exits: list[int], text_graph: str | None) -> dict[str, str]:
-    """Graph name -> kind for a bundle with these exits (and a text graph when the manifest names one)."""
+def expected_graphs(exits: list[int]) -> dict[str, str]:
+    """Graph name -> kind for a bundle with these exits (the text path is a table, not a graph)."""
     names = {"image_encoder": "image_encoder", "prologue": "prologue",
              "scorer_image": "scorer_image", "scorer_traj": "scorer_traj"}
-    if text_graph is not None:
-        names[text_graph] = "text_encoder"
     previous = 0
     for b in exits:
         names[segment_name(previous, b)] = "segment"
@@ -174,6 +172,43 @@ def _check_file_entry(c: _Checker, entry, where: str) -> None:
         c.fail(f"{where}.size", "must be >= 0")
 
 
+TEXT_CONTEXTS_FORMAT = "adaptive-wam-text-contexts"
+TEXT_CONTEXTS_VERSION = 1
+MAX_CAPTIONS = 100_000
+
+
+def _check_text_contexts(c: _Checker, spec, n_tokens) -> None:
+    """text.contexts: the table file entry (file, sha256, size), format/version, dtype, shape [N, R, D]
+    with 1 <= R <= n_tokens, and N unique caption strings (docs/bundle.md, "Text contexts")."""
+    if spec is None:
+        return
+    where = "text.contexts"
+    _check_file_entry(c, spec, where)
+    fmt = c.get(spec, "format", str, where)
+    if fmt is not None and fmt != TEXT_CONTEXTS_FORMAT:
+        c.fail(f"{where}.format", f"expected {TEXT_CONTEXTS_FORMAT!r}, got {fmt!r}")
+    version = c.get(spec, "version", int, where)
+    if version is not None and version != TEXT_CONTEXTS_VERSION:
+        c.fail(f"{where}.version", f"unsupported version {version} (this runtime reads {TEXT_CONTEXTS_VERSION})")
+    dtype = c.get(spec, "dtype", str, where)
+    if dtype is not None and dtype != "float32":
+        c.fail(f"{where}.dtype", f"expected 'float32', got {dtype!r}")
+    shape = c.get(spec, "shape", list, where)
+    shape_ok = shape is not None and len(shape) == 3 and all(_is(d, int) and d >= 1 for d in shape)
+    if shape is not None and not shape_ok:
+        c.fail(f"{where}.shape", f"expected [N, R, text_dim] of positive ints, got {shape!r}")
+    elif shape_ok and n_tokens is not None and shape[1] > n_tokens:
+        c.fail(f"{where}.shape", f"{shape[1]} rows per caption > text.n_tokens {n_tokens}")
+    captions = c.get(spec, "captions", list, where)
+    if captions is not None:
+        if not all(isinstance(x, str) for x in captions) or len(set(captions)) != len(captions):
+            c.fail(f"{where}.captions", "expected unique strings")
+        elif len(captions) > MAX_CAPTIONS:
+            c.fail(f"{where}.captions", f"{len(captions)} captions, more than {MAX_CAPTIONS}")
+        elif shape_ok and len(captions) != shape[0]:
+            c.fail(f"{where}.captions", f"{len(captions)} captions != shape[0] {shape[0]}")
+
+
 def check_manifest(data: dict) -> list[str]:
     """Problems with a parsed manifest, each 'key.path: what is wrong'; [] when valid."""
     c = _Checker()
@@ -265,14 +300,22 @@ def check_manifest(data: dict) -> list[str]:
                     c.fail(f"{here}.std", "must be > 0")
 
     text = c.get(data, "text", dict, "") or {}
-    text_graph = c.get(text, "graph", str, "text")
-    if text_graph is not None and text_graph != "text_encoder":
-        c.fail("text.graph", f"expected 'text_encoder' (prompt tables are not supported), got {text_graph!r}")
+    if "graph" in text:
+        c.fail("text.graph", "text-encoder graphs were replaced by the text-context table (text.contexts) "
+                             "in schema 2; re-export the bundle")
     n_tokens = c.get(text, "n_tokens", int, "text")
     if n_tokens is not None and not 1 <= n_tokens <= 4096:
         c.fail("text.n_tokens", f"{n_tokens} outside [1, 4096]")
     c.get(text, "tokenizer", str, "text")
-    c.get(text, "caption", dict, "text")
+    c.get(text, "encoder", str, "text")
+    caption = c.get(text, "caption", dict, "text") or {}
+    bands = c.get(caption, "speed_bands_mps", list, "text.caption")
+    if bands is not None and not (len(bands) == 3 and all(_is(b, float) and math.isfinite(b) for b in bands)):
+        c.fail("text.caption.speed_bands_mps", f"expected 3 finite numbers, got {bands!r}")
+    for key in ("turn_threshold_m", "max_speed_mps"):
+        if c.get(caption, key, float, "text.caption") is not None:
+            _check_number(c, caption[key], f"text.caption.{key}", low=0)
+    _check_text_contexts(c, c.get(text, "contexts", dict, "text"), n_tokens)
 
     opset = c.get(data, "opset", int, "")
     if opset is not None and opset < 17:
@@ -283,7 +326,7 @@ def check_manifest(data: dict) -> list[str]:
 
     graphs = c.get(data, "graphs", dict, "") or {}
     if exits_ok and "graphs" in data:
-        expected = expected_graphs(exits, text_graph)
+        expected = expected_graphs(exits)
         for name in sorted(set(expected) - set(graphs)):
             c.fail(f"graphs.{name}", "missing (implied by the exits)")
         for name in sorted(set(graphs) - set(expected)):

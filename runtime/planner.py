@@ -1,6 +1,6 @@
 """`Runtime.plan`: Algorithm 1 (docs/contracts.md) on one frame with onnxruntime only.
 
-Per frame: preprocess (opencv), caption -> text context (cached per caption string), image encoder,
+Per frame: preprocess (opencv), caption -> text context (a row of the bundle's text table), image encoder,
 prologue, scorer image feature (once), then per exit in order only the segment not yet run, that exit's
 head and the scorer; the tie rule and the stop rule are those of models.planner.select_adaptive.
 Randomness is explicit: `runtime.noise.draw_plan_noise(config, seed)` unless the caller passes `noise`.
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -23,7 +22,7 @@ from runtime.gamma import Gamma
 from runtime.noise import draw_plan_noise, head_noise_init_key, head_noise_steps_key, video_noise_key
 from runtime.preprocess import preprocess
 from runtime.session import StageRunner
-from runtime.text import build_caption, tokenize
+from runtime.text import build_caption
 
 MODES = ("adaptive", "fixed", "full", "trace")
 COMMANDS = ("left", "straight", "right", "unknown")
@@ -111,17 +110,15 @@ class Runtime:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 text_cache_size: int = 256, allow_spinning: bool = False) -> None:
+                 allow_spinning: bool = False) -> None:
         self.bundle = bundle
         self.config = bundle.config()
         self.runner = StageRunner(bundle, providers, intra_op_threads, inter_op_threads, deterministic, allow_spinning)
         self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])
         self.preprocessing = bundle.manifest["preprocessing"]
-        self.n_tokens = int(bundle.manifest["text"]["n_tokens"])
         self.latency = LatencyProfile(bundle.manifest["latency_profile"])
-        self._text_cache: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._text_cache_size = int(text_cache_size)
         store = self.runner.store
+        self._text_context = np.zeros(store.shape("text_context"), dtype=np.float32)
         self._noise_shapes = {video_noise_key(): store.shape("video_noise")}
         for b in bundle.exits:
             self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
@@ -135,22 +132,17 @@ class Runtime:
         history = np.zeros((4, 7), dtype=np.float32)
         for _ in range(frames):
             self.plan(image, history, np.array([0, 0, 0, 1], dtype=np.float32), seed=0, mode="trace")
-        self._text_cache.clear()
 
     # -- per-frame pieces ------------------------------------------------------------------------------
 
     def _text(self, caption: str) -> None:
-        store = self.runner.store
-        cached = self._text_cache.get(caption)
-        if cached is not None:
-            self._text_cache.move_to_end(caption)
-            store.write("text_context", cached)
-            return
-        store.write("token_ids", tokenize(caption, self.n_tokens)[None])
-        self.runner.run("text")
-        self._text_cache[caption] = store.read("text_context")
-        if len(self._text_cache) > self._text_cache_size:
-            self._text_cache.popitem(last=False)
+        """Write the caption's text context (zero-padded to the prologue's rows); a caption the bundle's
+        table lacks raises runtime.text_table.UnknownCaption (a BundleError)."""
+        rows = self.bundle.text.lookup(caption)
+        buffer = self._text_context
+        buffer[0, :rows.shape[0]] = rows
+        buffer[0, rows.shape[0]:] = 0.0
+        self.runner.store.write("text_context", buffer)
 
     def _noise(self, seed: int | None, noise: Mapping | None) -> Mapping:
         if noise is None:

@@ -6,8 +6,9 @@ provider's device; each stage's IOBinding is bound once at construction and reus
 the hidden state never leaves the device between segments. Host data enters only through
 `ValueStore.write` (an in-place copy into the bound buffer) and leaves only through `ValueStore.read`.
 
-Store keys: frame inputs `token_ids`, `backbone_image`, `scorer_image`, `video_noise`, `ego_status`,
-`history`, `noise_init@<exit>`, `noise_steps@<exit>`; intermediates `text_context`, `latent`, `e0`,
+Store keys: frame inputs `text_context` (the caption's row of the bundle's text table, zero-padded),
+`backbone_image`, `scorer_image`, `video_noise`, `ego_status`, `history`, `noise_init@<exit>`,
+`noise_steps@<exit>`; intermediates `latent`, `e0`,
 `context`, `image_feature`; the hidden state ping-pongs between `hidden#0` and `hidden#1` (the prologue
 writes #0, segment k reads #(k % 2) and writes #((k + 1) % 2), head k reads what segment k wrote);
 results `trajectory@<exit>` [1, 8, 3] and `components@<exit>` [1, 6] (the scorer is bound with N = 1,
@@ -56,7 +57,6 @@ def hidden_key(index: int) -> str:
 def stage_table(bundle: Bundle) -> dict[str, Stage]:
     """Every stage of a frame, in the order a full trace runs them."""
     stages = [
-        Stage("text", "text_encoder", (("token_ids", "token_ids"),), (("text_context", "text_context"),)),
         Stage("image_encoder", "image_encoder", (("image", "backbone_image"),), (("latent", "latent"),)),
         Stage("prologue", "prologue",
               (("latent", "latent"), ("video_noise", "video_noise"), ("text_context", "text_context")),
