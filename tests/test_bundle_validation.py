@@ -189,8 +189,8 @@ def test_wrong_type(bundle):
 
 
 def test_wrong_schema_version(bundle):
-    edit_manifest(bundle, lambda d: d.update(schema_version=2))
-    refused(bundle, "schema_version", "unsupported version 2")
+    edit_manifest(bundle, lambda d: d.update(schema_version=3))
+    refused(bundle, "schema_version", "unsupported version 3")
 
 
 def test_exits_inconsistent_with_config(bundle):
@@ -220,8 +220,121 @@ def test_io_symbolic_dim_mismatch(bundle):
 
 
 def test_io_dtype_mismatch(bundle):
-    edit_manifest(bundle, lambda d: d["graphs"]["text_encoder"]["inputs"][0].update(dtype="int32"))
-    refused(bundle, "graphs/text_encoder.onnx", "'token_ids' dtype int64 != manifest int32")
+    edit_manifest(bundle, lambda d: d["graphs"]["image_encoder"]["inputs"][0].update(dtype="float16"))
+    refused(bundle, "graphs/image_encoder.onnx", "'image' dtype float32 != manifest float16")
+
+
+# ---------------------------------------------------------------- the text-context table
+
+TABLE = "text/contexts.npy"
+
+
+def write_table(root, array):
+    """Replace the table file and re-record its hash, size and shape (re-signed), so only the check
+    under test can refuse it."""
+    import numpy as np
+
+    with open(os.path.join(root, TABLE), "wb") as handle:
+        np.save(handle, array, allow_pickle=True)
+
+    def edit(d):
+        d["text"]["contexts"].update(file_entry(root, TABLE))
+        d["text"]["contexts"]["shape"] = list(getattr(array, "shape", ()))
+    edit_manifest(root, edit)
+
+
+def table_of(root):
+    import numpy as np
+
+    return np.load(os.path.join(root, TABLE), allow_pickle=False)
+
+
+def test_text_table_loads_and_covers_every_caption(bundle):
+    from runtime.text import all_captions
+
+    loaded = load_bundle(bundle)
+    assert list(loaded.text.captions) == all_captions(tiny().to_dict())
+    row = loaded.text.lookup("Vehicle fast turning left at 12.3 m/s in urban environment.")
+    assert row.shape == (12, 64) and not row.flags.writeable
+
+
+def test_text_table_byte_changed(bundle):
+    path = os.path.join(bundle, TABLE)
+    raw = bytearray(open(path, "rb").read())
+    raw[-5] ^= 0xFF
+    open(path, "wb").write(bytes(raw))
+    refused(bundle, TABLE, "sha256", "text.contexts", "file changed")
+
+
+def test_text_table_non_finite_values(bundle):
+    array = table_of(bundle).copy()
+    array[3, 0, 0] = float("nan")
+    write_table(bundle, array)
+    refused(bundle, TABLE, "NaN")
+
+
+def test_text_table_missing_a_caption(bundle):
+    array = table_of(bundle)[1:]
+    write_table(bundle, array)
+
+    def edit(d):
+        d["text"]["contexts"]["captions"] = d["text"]["contexts"]["captions"][1:]
+    edit_manifest(bundle, edit)
+    refused(bundle, "text.contexts.captions", "1211 captions != the 1212", "first missing ['Vehicle cruising at 3.0")
+
+
+def test_text_table_captions_reordered(bundle):
+    def edit(d):
+        captions = d["text"]["contexts"]["captions"]
+        captions[0], captions[1] = captions[1], captions[0]
+    edit_manifest(bundle, edit)
+    refused(bundle, "text.contexts.captions", "or another order")
+
+
+def test_text_table_shape_and_dtype_disagree_with_the_manifest(bundle):
+    original = table_of(bundle)
+    write_table(bundle, original.astype("float64"))
+    refused(bundle, TABLE, "dtype float64 != float32")
+    write_table(bundle, original)
+    edit_manifest(bundle, lambda d: d["text"]["contexts"].update(shape=[1212, 11, 64]))
+    refused(bundle, TABLE, "shape [1212, 12, 64] != [1212, 11, 64]")
+
+
+def test_text_table_with_pickled_objects(bundle):
+    import numpy as np
+
+    write_table(bundle, np.array([{"a": 1}], dtype=object))
+    edit_manifest(bundle, lambda d: d["text"]["contexts"].update(shape=[1212, 12, 64]))
+    refused(bundle, TABLE, "without pickles")
+
+
+def test_text_table_rows_beyond_the_prologue_input(bundle):
+    import numpy as np
+
+    write_table(bundle, np.zeros((1212, 17, 64), dtype=np.float32))
+    refused(bundle, "text.contexts.shape", "17 rows per caption > text.n_tokens 16")
+
+
+def test_text_table_path_escapes_the_bundle(bundle):
+    edit_manifest(bundle, lambda d: d["text"]["contexts"].update(file="../contexts.npy"))
+    refused(bundle, "../contexts.npy", "text.contexts")
+
+
+def test_text_encoder_graph_layout_of_schema_1_is_refused(bundle):
+    edit_manifest(bundle, lambda d: d["text"].update(graph="text_encoder"))
+    refused(bundle, "text.graph", "replaced by the text-context table")
+    edit_manifest(bundle, lambda d: d.update(schema_version=1))
+    refused(bundle, "schema_version", "unsupported version 1")
+
+
+def test_unknown_caption_is_a_bundle_error_naming_the_table(bundle):
+    from runtime.text_table import UnknownCaption
+
+    loaded = load_bundle(bundle)
+    with pytest.raises(BundleError) as info:
+        loaded.text.lookup("Vehicle flying at 5.0 m/s in urban environment.")
+    assert isinstance(info.value, UnknownCaption)
+    assert "text/contexts.npy" in str(info.value) and "'Vehicle flying at 5.0" in str(info.value)
 
 
 def test_io_name_not_the_contract(bundle):

@@ -64,7 +64,7 @@ def test_every_graph_is_checker_clean_standard_and_matches_its_manifest_entry(bu
     from export.onnx_export import check_graph_file, file_sha256, read_io_signature
 
     cfg = manifest["model"]["config"]
-    expected = {"text_encoder", "image_encoder", "prologue", "scorer_image", "scorer_traj"}
+    expected = {"image_encoder", "prologue", "scorer_image", "scorer_traj"}  # text: a table, no graph
     previous = 0
     for b in cfg["exits"]:
         expected |= {f"segment_{previous}_{b}", f"head_{b}"}
@@ -192,10 +192,12 @@ def test_forced_external_data_loads_in_the_runtime_and_matches(bundle, manifest,
 def test_verify_with_the_model_passes_every_graph_and_every_mode(verify_report, manifest):
     report = verify_report
     assert report["ok"] and report["same_source"]
-    rows = report["graphs"]
+    rows = [r for r in report["graphs"] if r["graph"] != "text_contexts"]
     assert {r["graph"] for r in rows} == set(manifest["graphs"])
     for r in rows:
         assert r["ok"] and r["cases"] == 2 and r["min_atol"] <= r["atol"], r
+    (text,) = [r for r in report["graphs"] if r["graph"] == "text_contexts"]  # table vs the live encoder
+    assert text["ok"] and text["cases"] == 1 and text["max_abs"] <= 1e-5, text
         assert r["cosine"] > 0.9999 and np.isfinite(r["max_abs"]) and r["p99_abs"] <= r["max_abs"]
     plans = report["plans"]
     modes = {(p["mode"], p["eta"], p["exit"]) for p in plans}
@@ -215,15 +217,45 @@ def test_verify_detects_a_different_model(bundle, manifest):
     """Same config, other weights: the per-graph comparison fails for every graph that has weights."""
     from export.graphs import build_graphs
     from export.reference import load_model
-    from export.verify import _fixture_graph_cases, compare_graphs
+    from export.verify import _fixture_graph_cases, compare_graphs, compare_text_contexts
     from runtime.bundle import load_bundle
 
     other = load_model("random-init:tiny:1")[0]
     loaded = load_bundle(bundle)
     rows = compare_graphs(loaded, build_graphs(other), [_fixture_graph_cases(loaded)])
     bad = {r["graph"] for r in rows if not r["ok"]}
-    assert {"text_encoder", "image_encoder", "scorer_image", "segment_0_5", "head_5"} <= bad
+    assert {"image_encoder", "scorer_image", "segment_0_5", "head_5"} <= bad
     assert all("beyond atol" in r["problem"] for r in rows if not r["ok"])
+    (text,) = compare_text_contexts(loaded, other)
+    assert not text["ok"] and "beyond atol" in text["problem"]
+
+
+def test_text_table_of_the_export_covers_every_caption_and_is_refused_when_tampered(bundle, manifest, model, tmp_path):
+    from export.text_table import model_caption_table
+    from export.verify import compare_text_contexts
+    from runtime.bundle import BundleError, load_bundle
+    from runtime.manifest import sign
+    from runtime.text import all_captions
+
+    entry = manifest["text"]["contexts"]
+    assert entry["captions"] == all_captions(manifest["model"]["config"]) and len(entry["captions"]) == 1212
+    assert entry["file"] == "text/contexts.npy" and entry["shape"][0] == 1212 and entry["shape"][2] == 64
+    assert manifest["text"]["encoder"] == "tiny-transformer" and manifest["text"]["tokenizer"] == "awam-words-v1"
+    table = np.load(bundle / entry["file"], allow_pickle=False)
+    np.testing.assert_array_equal(table, model_caption_table(model).contexts)  # exactly what the encoder gives
+    assert compare_text_contexts(load_bundle(bundle), model)[0]["ok"]
+
+    copy = tmp_path / "B"
+    shutil.copytree(bundle, copy)
+    tampered = table.copy()
+    tampered[100, 0, 0] += 0.5
+    np.save(copy / entry["file"], tampered)
+    with pytest.raises(BundleError, match=r"text/contexts.npy: sha256 .* \(file changed\)"):
+        load_bundle(copy)
+    entry = dict(entry, **_file_entry(copy, copy / entry["file"]))  # re-hashed and re-signed: loads, but
+    (copy / "manifest.json").write_text(json.dumps(sign({**manifest, "text": {**manifest["text"], "contexts": entry}})))
+    (row,) = compare_text_contexts(load_bundle(copy), model)  # verify catches the wrong context
+    assert not row["ok"] and row["max_abs"] == pytest.approx(0.5, abs=1e-6)
 
 
 def _result(exits_q, selected, trajectory_shift_m=0.0):

@@ -1,5 +1,5 @@
 """Runtime.plan on real onnxruntime sessions of a fake bundle: Algorithm 1, modes, determinism, deadline,
-text cache, external data, fixture replay; and on a real tiny export when export is importable."""
+text table, external data, fixture replay; and on a real tiny export when export is importable."""
 from __future__ import annotations
 
 import json
@@ -129,18 +129,26 @@ def test_explicit_noise_equals_seeded_noise(runtime, frame):
     assert [x.trajectory.tobytes() for x in a.attempts] == [x.trajectory.tobytes() for x in b.attempts]
 
 
-def test_text_context_cached_per_caption(bundle_dir, frame):
+def test_text_context_is_the_captions_table_row(bundle_dir, frame):
+    from runtime.bundle import BundleError
+
     rt = Runtime(load_bundle(bundle_dir), intra_op_threads=1)
     image, history, command = frame
     first = rt.plan(image, history, command, seed=0, mode="full")
     again = rt.plan(image, history, command, seed=0, mode="full")
+    written = rt.runner.store.read("text_context")[0]
+    row = rt.bundle.text.lookup(first.caption)
+    np.testing.assert_array_equal(written[:row.shape[0]], row)
+    assert np.all(written[row.shape[0]:] == 0)  # zero-padded to the prologue's rows
     fast = history.copy()
     fast[:, 3] = 12.0
     other = rt.plan(image, fast, command, seed=0, mode="full")
     assert first.caption == again.caption != other.caption
-    assert list(rt._text_cache) == [first.caption, other.caption]
     np.testing.assert_array_equal(first.trajectory, again.trajectory)
     assert first.trajectory.tobytes() != other.trajectory.tobytes()  # the text context reaches the plan
+    rt.config["caption_speed_bands_mps"] = [0.5, 3.0, 4.0]  # a caption builder out of step with the table
+    with pytest.raises(BundleError, match=r"text/contexts.npy: caption 'Vehicle fast at 5.0"):
+        rt.plan(image, history, command, seed=0, mode="full")
 
 
 def test_deadline_stops_before_an_exit_predicted_to_overrun(bundle_dir, tmp_path, frame):

@@ -11,7 +11,7 @@ import torch
 
 from models.config import tiny
 from models.text_encoder import TinyTextEncoder
-from runtime.text import PAD_ID, UNK_ID, VOCAB, VOCAB_SIZE, build_caption, split_words, tokenize
+from runtime.text import PAD_ID, UNK_ID, VOCAB, VOCAB_SIZE, all_captions, build_caption, split_words, tokenize
 
 
 def history(speed_mps=5.0, oldest=(-6.0, 0.0, 0.0), vy_mps=0.0):
@@ -100,10 +100,57 @@ def test_tokenizer_ids_padding_unknown_and_truncation():
 
 def test_every_producible_caption_fits_tiny_without_unknown_words():
     n_tokens = tiny().text.n_tokens
-    for speed in (0.0, 1.0, 4.0, 9.5, 99.9):
-        for lateral in (-1.0, 0.0, 1.0):
-            ids = tokenize(build_caption(history(speed, oldest=(-6.0, lateral, 0.0))), n_tokens)
-            assert UNK_ID not in ids.tolist() and ids[-1] == PAD_ID
+    for caption in all_captions():
+        ids = tokenize(caption, n_tokens)
+        assert UNK_ID not in ids.tolist() and ids[-1] == PAD_ID
+
+
+def _swept_captions(config=None, top_mps=45.0):
+    """Every caption build_caption returns on a 5 mm/s speed sweep (plus each band limit and its float32
+    neighbours) to above the max speed, for straight, left and right histories."""
+    from runtime.text import DEFAULT_SPEED_BANDS_MPS
+
+    bands = (config or {}).get("caption_speed_bands_mps", DEFAULT_SPEED_BANDS_MPS)
+    speeds = set(np.round(np.arange(0.0, top_mps, 0.005), 3).tolist())
+    for b in bands:
+        b32 = np.float32(b)
+        speeds |= {float(np.nextafter(b32, -np.inf)), float(b32), float(np.nextafter(b32, np.inf))}
+    out = set()
+    for lateral in (-1.0, 0.0, 1.0):
+        rows = np.repeat(history(0.0, oldest=(-6.0, lateral, 0.0))[None], len(speeds), axis=0)
+        for h, v in zip(rows, sorted(speeds)):
+            h[-1, 3] = v
+            out.add(build_caption(h, config))
+    return out
+
+
+def test_all_captions_are_exactly_the_captions_the_builder_produces():
+    table = all_captions()
+    assert len(table) == len(set(table)) == 1212 and table == sorted(table)
+    assert set(table) == _swept_captions()
+    # band limits that fall inside a printed speed's rounding interval give two motions at that speed
+    assert {"Vehicle cruising at 8.0 m/s in urban environment.", "Vehicle fast at 8.0 m/s in urban environment.",
+            "Vehicle stationary at 0.5 m/s in urban environment.",
+            "Vehicle slowly at 0.5 m/s in urban environment."} <= set(table)
+
+
+def test_all_captions_follow_the_config_limits():
+    cfg = dataclasses.replace(tiny(), caption_speed_bands_mps=(1.0, 2.25, 4.0), caption_max_speed_mps=6.0)
+    table = all_captions(cfg.to_dict())
+    swept = _swept_captions(cfg.to_dict(), top_mps=8.0)
+    assert swept <= set(table)  # 2.25 sits on a rounding boundary: the table may list one extra caption
+    assert len(set(table) - swept) <= 3
+    assert max(float(c.split(" at ")[1].split()[0]) for c in table) == 6.0
+
+
+def test_printed_speed_is_clipped_at_the_max_speed():
+    assert build_caption(history(55.0)) == "Vehicle fast at 40.0 m/s in urban environment."
+    assert build_caption(history(39.97)) == "Vehicle fast at 40.0 m/s in urban environment."
+    assert build_caption(history(12.0), max_speed_mps=10.0) == "Vehicle fast at 10.0 m/s in urban environment."
+    legacy = {k: v for k, v in tiny().to_dict().items() if k != "caption_max_speed_mps"}  # older configs
+    assert build_caption(history(55.0), legacy).endswith("at 40.0 m/s in urban environment.")
+    with pytest.raises(ValueError, match="max speed"):
+        build_caption(history(5.0), max_speed_mps=float("nan"))
 
 
 def test_runtime_text_and_noise_do_not_import_torch():
