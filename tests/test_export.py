@@ -196,9 +196,9 @@ def test_verify_with_the_model_passes_every_graph_and_every_mode(verify_report, 
     assert {r["graph"] for r in rows} == set(manifest["graphs"])
     for r in rows:
         assert r["ok"] and r["cases"] == 2 and r["min_atol"] <= r["atol"], r
+        assert r["cosine"] > 0.9999 and np.isfinite(r["max_abs"]) and r["p99_abs"] <= r["max_abs"]
     (text,) = [r for r in report["graphs"] if r["graph"] == "text_contexts"]  # table vs the live encoder
     assert text["ok"] and text["cases"] == 1 and text["max_abs"] <= 1e-5, text
-        assert r["cosine"] > 0.9999 and np.isfinite(r["max_abs"]) and r["p99_abs"] <= r["max_abs"]
     plans = report["plans"]
     modes = {(p["mode"], p["eta"], p["exit"]) for p in plans}
     exits = manifest["exits"]
@@ -231,6 +231,7 @@ def test_verify_detects_a_different_model(bundle, manifest):
 
 
 def test_text_table_of_the_export_covers_every_caption_and_is_refused_when_tampered(bundle, manifest, model, tmp_path):
+    from export.bundle_writer import _file_entry
     from export.text_table import model_caption_table
     from export.verify import compare_text_contexts
     from runtime.bundle import BundleError, load_bundle
@@ -252,8 +253,9 @@ def test_text_table_of_the_export_covers_every_caption_and_is_refused_when_tampe
     np.save(copy / entry["file"], tampered)
     with pytest.raises(BundleError, match=r"text/contexts.npy: sha256 .* \(file changed\)"):
         load_bundle(copy)
-    entry = dict(entry, **_file_entry(copy, copy / entry["file"]))  # re-hashed and re-signed: loads, but
-    (copy / "manifest.json").write_text(json.dumps(sign({**manifest, "text": {**manifest["text"], "contexts": entry}})))
+    data = json.loads((copy / "manifest.json").read_text())  # (the module's manifest fixture is edited elsewhere)
+    data["text"]["contexts"].update(_file_entry(copy, copy / entry["file"]))  # re-hashed and re-signed: loads
+    (copy / "manifest.json").write_text(json.dumps(sign(data)))
     (row,) = compare_text_contexts(load_bundle(copy), model)  # verify catches the wrong context
     assert not row["ok"] and row["max_abs"] == pytest.approx(0.5, abs=1e-6)
 

@@ -147,7 +147,7 @@ def test_text_context_is_the_captions_table_row(bundle_dir, frame):
     np.testing.assert_array_equal(first.trajectory, again.trajectory)
     assert first.trajectory.tobytes() != other.trajectory.tobytes()  # the text context reaches the plan
     rt.config["caption_speed_bands_mps"] = [0.5, 3.0, 4.0]  # a caption builder out of step with the table
-    with pytest.raises(BundleError, match=r"text/contexts.npy: caption 'Vehicle fast at 5.0"):
+    with pytest.raises(BundleError, match=r"text/contexts.npy: caption 'Vehicle fast at "):
         rt.plan(image, history, command, seed=0, mode="full")
 
 

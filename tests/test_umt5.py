@@ -154,3 +154,15 @@ def test_loads_the_checkpoint_by_name_in_bf16(small_encoder, tmp_path):
     torch.save(state, tmp_path / "bad.pth")
     with pytest.raises(ValueError, match=r"bad.pth.*norm.weight.*encoder.norm.weight"):
         load_official_t5(tmp_path / "bad.pth", small_encoder.cfg)
+
+
+def test_text_table_command_refuses_a_missing_tokenizer_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "awam", "text-table", "--t5", str(tmp_path / "t5.pth"),
+                             "--tokenizer", str(tmp_path / "nope"), "--out", str(tmp_path / "t.npz")],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("awam text-table: ") and "spiece.model" in result.stderr
+    assert not (tmp_path / "t.npz").exists()
