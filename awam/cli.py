@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("models.inspect_cli", "parameter counts and state-dict tables of a preset or checkpoint"),
     "keygen": ("runtime.keygen_cli", "write a new Ed25519 key pair for signing bundles"),
     "sign": ("runtime.sign_cli", "validate a bundle and write its detached signature"),
+    "text-table": ("export.text_table_cli", "encode every caption with umT5-XXL once into a text-context table"),
 }
 
 

@@ -6,7 +6,9 @@ the bundle (relative, no '..', no symlink, link count 1), size and sha256 of the
 external-data file, the ONNX file parsed from the hashed bytes without loading external data, every
 EXTERNAL tensor's location (any depth) listed for that graph and within its file, standard operator
 domains only, the opset, and the graph's IO signature (names, dtypes, shapes incl. symbolic dims, compared
-as strings, never evaluated) equal to the manifest's. Any failure raises `BundleError` naming the file.
+as strings, never evaluated) equal to the manifest's; then the text-context table (runtime.text_table:
+path, size, sha256, header, shape, finite values, captions = every caption the builder produces, rows
+within the prologue's text_context). Any failure raises `BundleError` naming the file.
 Trust comes first: right after manifest.json parses, its signature (runtime.signing) is checked against
 the caller's trusted keys; then the release version against the caller's state file (runtime.release);
 after the graphs, the manifest's fields against their IO shapes and a memory bound (runtime.semantic).
@@ -99,6 +101,8 @@ class Bundle:
     """The release state file load_bundle checked against; Runtime records this release in it."""
     optimized: Mapping[str, GraphSpec] | None = None
     """onnxruntime-optimized copies of `graphs` (runtime.optimized), validated like them; None when absent."""
+    text: "TextContexts | None" = None
+    """The validated caption -> text-context table (runtime.text_table.TextContexts)."""
 
     def config(self) -> dict:
         return json.loads(json.dumps(_thaw(self.manifest["model"]["config"])))
@@ -113,11 +117,6 @@ class Bundle:
 
     def head(self, index: int) -> GraphSpec:
         return self.graphs[manifest_schema.head_name(self.exits[index])]
-
-    @property
-    def text_graph(self) -> GraphSpec | None:
-        name = self.manifest["text"]["graph"]
-        return None if name is None else self.graphs[name]
 
 
 def _freeze(value):
@@ -292,16 +291,17 @@ def load_bundle(path: str | os.PathLike, *, trusted_keys=None, allow_unsigned: b
     except ValueError as exc:
         raise BundleError(f"{MANIFEST}: {exc}") from None
     exits = tuple(data["exits"])
-    kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
+    kinds = manifest_schema.expected_graphs(list(exits))
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
     check_semantics(data, graphs, exits, DEFAULT_MEMORY_LIMIT_BYTES if memory_limit_bytes is None
                     else memory_limit_bytes)
+    text = _load_text(root, data, graphs)
     optimized = _load_optimized(root, data, kinds) if with_optimized and data.get("optimized") else None
     return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,
                   eta=float(data["eta"]["value"]), graphs=MappingProxyType(graphs), trust=trust, release=release,
                   release_state=None if release_state is None else os.fspath(release_state),
-                  optimized=None if optimized is None else MappingProxyType(optimized))
+                  optimized=None if optimized is None else MappingProxyType(optimized), text=text)
 
 
 # Operator domains of onnxruntime's own fused kernels, which its optimizer writes into saved graphs; they
@@ -322,3 +322,20 @@ def _load_optimized(root: str, data: dict, kinds: dict[str, str]) -> dict[str, G
         spec = {**entry, "inputs": source["inputs"], "outputs": source["outputs"]}
         out[name] = _load_graph(root, name, kinds[name], spec, data["opset"], where, ORT_DOMAINS)
     return out
+
+
+def _load_text(root: str, data: dict, graphs: dict[str, GraphSpec]):
+    """The text-context table of manifest text.contexts, verified like a graph file, rows within the
+    prologue's text_context input."""
+    from runtime.text_table import load_text_contexts
+
+    spec = data["text"]["contexts"]
+    table_file, raw = _verified_file(root, spec["file"], spec["sha256"], spec["size"], "text.contexts",
+                                     keep_bytes=True)
+    table = load_text_contexts(raw, table_file.rel, spec, data["model"]["config"])
+    context = graphs["prologue"].input("text_context")
+    if context.dtype != "float32" or len(context.shape) != 3 or context.shape[2] != table.contexts.shape[2] \
+            or not isinstance(context.shape[1], int) or context.shape[1] < table.rows:
+        raise BundleError(f"{table_file.rel}: rows [{table.rows}, {table.contexts.shape[2]}] do not fit the "
+                          f"prologue's text_context {context.dtype}{list(context.shape)}")
+    return table

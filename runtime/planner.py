@@ -1,6 +1,6 @@
 """`Runtime.plan`: Algorithm 1 (docs/contracts.md) on one frame with onnxruntime only.
 
-Per frame: preprocess (opencv), caption -> text context (cached per caption string), image encoder,
+Per frame: preprocess (opencv), caption -> text context (a row of the bundle's text table), image encoder,
 prologue, scorer image feature (once), then per exit in order only the segment not yet run, that exit's
 head and the scorer; the tie rule and the stop rule are those of models.planner.select_adaptive.
 Randomness is explicit: `runtime.noise.draw_plan_noise(config, seed)` unless the caller passes `noise`.
@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -25,7 +24,7 @@ from runtime.noise import draw_plan_noise, head_noise_init_key, head_noise_steps
 from runtime.preprocess import preprocess
 from runtime.release import record_release
 from runtime.session import StageRunner
-from runtime.text import build_caption, tokenize
+from runtime.text import build_caption
 
 MODES = ("adaptive", "fixed", "full", "trace")
 COMMANDS = ("left", "straight", "right", "unknown")
@@ -142,7 +141,7 @@ class Runtime:
 
     def __init__(self, bundle: Bundle, providers=("CPUExecutionProvider",), intra_op_threads: int | None = None,
                  inter_op_threads: int | None = None, deterministic: bool = True,
-                 text_cache_size: int = 256, allow_spinning: bool = False, optimized: str = "auto") -> None:
+                 allow_spinning: bool = False, optimized: str = "auto") -> None:
         if not isinstance(bundle, Bundle) or bundle.trust is None:
             raise BundleError("Runtime needs a Bundle returned by runtime.bundle.load_bundle(path, "
                               "trusted_keys=[...]) (or allow_unsigned=True), which checks its signature; got "
@@ -156,11 +155,9 @@ class Runtime:
             record_release(bundle.release_state, bundle.release, bundle.manifest_sha256)
         self.gamma = Gamma.from_manifest(bundle.manifest["gamma"])
         self.preprocessing = bundle.manifest["preprocessing"]
-        self.n_tokens = int(bundle.manifest["text"]["n_tokens"])
         self.latency = LatencyProfile(bundle.manifest["latency_profile"])
-        self._text_cache: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._text_cache_size = int(text_cache_size)
         store = self.runner.store
+        self._text_context = np.zeros(store.shape("text_context"), dtype=np.float32)
         self._noise_shapes = {video_noise_key(): store.shape("video_noise")}
         for b in bundle.exits:
             self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
@@ -175,22 +172,17 @@ class Runtime:
         with self._lock:
             for _ in range(frames):
                 self.plan(image, history, np.array([0, 0, 0, 1], dtype=np.float32), seed=0, mode="trace")
-            self._text_cache.clear()
 
     # -- per-frame pieces ------------------------------------------------------------------------------
 
     def _text(self, caption: str) -> None:
-        store = self.runner.store
-        cached = self._text_cache.get(caption)
-        if cached is not None:
-            self._text_cache.move_to_end(caption)
-            store.write("text_context", cached)
-            return
-        store.write("token_ids", tokenize(caption, self.n_tokens)[None])
-        self.runner.run("text")
-        self._text_cache[caption] = store.read("text_context")
-        if len(self._text_cache) > self._text_cache_size:
-            self._text_cache.popitem(last=False)
+        """Write the caption's text context (zero-padded to the prologue's rows); a caption the bundle's
+        table lacks raises runtime.text_table.UnknownCaption (a BundleError)."""
+        rows = self.bundle.text.lookup(caption)
+        buffer = self._text_context
+        buffer[0, :rows.shape[0]] = rows
+        buffer[0, rows.shape[0]:] = 0.0
+        self.runner.store.write("text_context", buffer)
 
     def _noise(self, seed: int | None, noise: Mapping | None) -> Mapping:
         if noise is None:

@@ -8,8 +8,8 @@ against its range and against the graphs' IO shapes (docs/bundle.md, "Semantic v
 - gamma: at least one weighted component, every weight finite and > 0, no component twice;
 - preprocessing.backbone size == image_encoder input `image` [1, 3, H, W] == model.config.camera size;
   preprocessing.scorer size == scorer_image input `image` [1, 3, Hs, Ws];
-- text.n_tokens == the text graph's `token_ids` [1, n] (when the bundle has a text graph), and the text
-  graph's `text_context` == the prologue's `text_context` input;
+- text.n_tokens == the text graph's `token_ids` [1, n] (schema-1 bundles with a text graph only; the
+  schema-2 text-context table is checked against the prologue's `text_context` by runtime.text_table);
 - every noise input (video_noise, each head's noise_init / noise_steps) == the shape the runtime draws
   from model.config (`runtime.noise.noise_shapes`: DDIM step count, horizon, camera and VAE strides);
 - heads: ego_status [1, 8], history [1, 12], trajectory [1, horizon, action_dim]; scorer_traj reads
