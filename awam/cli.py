@@ -13,6 +13,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.cli", "write an ONNX bundle from a checkpoint or a random-init preset"),
+    "optimize": ("export.optimize_cli", "write an fp16 or int8 variant of a bundle with onnxruntime's tools"),
     "verify": ("export.verify_cli", "check a bundle against PyTorch, or against its own fixtures"),
     "plan": ("runtime.cli", "plan one frame with a bundle (onnxruntime only)"),
     "trace": ("calibration.trace_cli", "run every exit on a scene set and record traces"),
