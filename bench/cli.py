@@ -1,9 +1,12 @@
-"""`awam bench BUNDLE`: onnxruntime runtime vs the PyTorch reference planner, side by side in one run.
+"""`awam bench BUNDLE`: one ratio table, every figure measured side by side in one run on the same frames.
 
-Both planners see the same seeded frames (`export.reference.random_frame`) and are called alternately,
-frame by frame, so that machine noise hits both alike; each call is timed around the whole plan
-(preprocessing and noise draws included on both sides). Reports per mode the median and p95 wall time of
-each and the ratio PyTorch / runtime, plus the runtime's median per-stage times in trace mode.
+All arms (runtime full/trace/adaptive/fixed, PyTorch eager per --modes, other thread counts, --variants)
+plan the same scene frames in one interleaved loop (bench.timing, order rotating per frame) so that
+machine noise hits all alike; each call is timed around the whole plan (preprocessing and noise draws
+included on both sides). Prints the per-mode runtime vs PyTorch table, the ratio table (bench.ratios; rows
+built in bench.ratio_bench: P1 overhead, P2 vs PyTorch, P3/P4 adaptive vs full/fixed with true scores, P5
+video, P6 expected cost, P7 memory, variants, thread scaling), the per-stage medians, and onnxruntime's
+per-operator profile of the heaviest graph. A new figure is one more rows_* function in bench.ratio_bench.
 
 `--profile` instead measures the per-stage latency profile on this machine (trace mode over a scene
 directory, default the fixtures) and stores it in the bundle's manifest (re-signed), for the runtime's
@@ -19,6 +22,7 @@ import time
 from pathlib import Path
 
 MODES = ("full", "trace", "adaptive")
+FIXTURE_SCENES = Path(__file__).resolve().parents[1] / "scenes" / "fixtures"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +36,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", dest="json_out", default=None, help="also write the results as JSON here")
     parser.add_argument("--profile", action="store_true",
                         help="measure the per-stage latency profile and store it in the bundle instead")
-    parser.add_argument("--scenes", default=None, help="scenes for --profile (default: the committed fixtures)")
+    parser.add_argument("--scenes", default=None,
+                        help="scenes whose frames are benched, and for --profile (default: the committed fixtures)")
+    parser.add_argument("--variants", default=None, metavar="B2,B3",
+                        help="variant bundles timed side by side with BUNDLE (latency ratio, true-score difference)")
+    parser.add_argument("--thread-scaling", default="1,2", metavar="N,M",
+                        help="thread counts of the full-path scaling row (default 1,2)")
+    parser.add_argument("--markdown", default=None, metavar="FILE", help="also write the ratio table as Markdown")
+    parser.add_argument("--no-pytorch", action="store_true", help="skip the PyTorch arms (P2 says so)")
+    parser.add_argument("--no-rss", action="store_true", help="skip the peak-RSS probe (P7)")
+    parser.add_argument("--no-op-profile", action="store_true", help="skip the per-operator profile")
 
 
 def _stats(samples_ms) -> dict:
@@ -51,28 +64,6 @@ def _model_source(bundle, override: str | None) -> str:
     raise ValueError(f"the bundle was exported from '{source}': pass that file with --checkpoint")
 
 
-def _side_by_side(runtime, model, frames, mode: str, eta: float, warmup: int) -> dict:
-    from export.reference import PlanCase, reference_plan
-
-    case = PlanCase(mode, eta=eta if mode == "adaptive" else None)
-    kwargs = {"mode": mode, "eta": case.eta}
-    rt_ms, pt_ms, stages = [], [], []
-    for k, frame in enumerate(frames):
-        t = time.perf_counter()
-        result = runtime.plan(frame.image, frame.ego_history, frame.command, seed=frame.seed, **kwargs)
-        rt = (time.perf_counter() - t) * 1e3
-        t = time.perf_counter()
-        reference_plan(model, frame, case)
-        pt = (time.perf_counter() - t) * 1e3
-        if k >= warmup:
-            rt_ms.append(rt)
-            pt_ms.append(pt)
-            stages.append(result.timings_ms)
-    rt_s, pt_s = _stats(rt_ms), _stats(pt_ms)
-    return {"mode": mode, "eta": case.eta, "runtime": rt_s, "pytorch": pt_s,
-            "ratio_pytorch_over_runtime": pt_s["median_ms"] / rt_s["median_ms"], "stages": stages}
-
-
 def _stage_medians(stage_dicts: list[dict]) -> dict[str, float]:
     import numpy as np
 
@@ -81,11 +72,9 @@ def _stage_medians(stage_dicts: list[dict]) -> dict[str, float]:
 
 
 def _bench(args) -> int:
-    import torch
-
-    from export.reference import load_model, random_frame
+    from bench.ratio_bench import collect, machine, mode_results, ratio_rows
+    from bench.ratios import format_markdown, format_text
     from runtime.bundle import load_bundle
-    from runtime.planner import Runtime
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     bad = [m for m in modes if m not in MODES]
@@ -93,34 +82,67 @@ def _bench(args) -> int:
         raise ValueError(f"--modes must be a subset of {','.join(MODES)}, got {args.modes!r}")
     if args.frames < 1 or args.warmup < 0:
         raise ValueError("--frames must be >= 1 and --warmup >= 0")
+    thread_counts = tuple(int(t) for t in args.thread_scaling.split(",") if t.strip())
+    if any(t < 1 for t in thread_counts):
+        raise ValueError(f"--thread-scaling takes thread counts >= 1, got {args.thread_scaling!r}")
+    variants = [v for v in (args.variants or "").split(",") if v.strip()]
     bundle = load_bundle(args.bundle)
-    torch.set_num_threads(args.threads)
-    model, _ = load_model(_model_source(bundle, args.checkpoint))
-    runtime = Runtime(bundle, intra_op_threads=args.threads)
-    frames = [random_frame(model.cfg, 5000 + k) for k in range(args.warmup + args.frames)]
-    results = []
-    for mode in modes:
-        print(f"bench: {mode} x {args.frames} frames (+{args.warmup} warm-up), {args.threads} threads", file=sys.stderr)
-        results.append(_side_by_side(runtime, model, frames, mode, float(bundle.eta), args.warmup))
+    model = None
+    if not args.no_pytorch:
+        import torch
+
+        from export.reference import load_model
+
+        torch.set_num_threads(args.threads)
+        model, _ = load_model(_model_source(bundle, args.checkpoint))
+    scenes = Path(args.scenes) if args.scenes else FIXTURE_SCENES
+    before = machine()
+    print(f"bench: {args.frames} frames (+{args.warmup} warm-up) of {scenes}, {args.threads} threads, arms interleaved",
+          file=sys.stderr)
+    collected = collect(args.bundle, scenes, frames=args.frames, warmup=args.warmup, threads=args.threads,
+                        thread_counts=thread_counts, variants=variants, model=model, pytorch_modes=modes,
+                        rss=not args.no_rss, op_profile=not args.no_op_profile,
+                        progress=lambda text: print(text, file=sys.stderr))
+    after = machine()
+    results = mode_results(collected, modes)
+    rows = ratio_rows(collected)
 
     print(f"bundle {args.bundle}  model {bundle.manifest['model']['source']}  threads {args.threads}  "
-          f"frames {args.frames}")
-    print(f"\n  {'mode':<16} {'runtime med':>12} {'p95':>9} {'pytorch med':>12} {'p95':>9} {'pytorch/runtime':>16}")
+          f"frames {args.frames}  scenes {scenes}")
+    print(f"machine {after['cpu']}, {after['cpus']} cpus, onnxruntime {after['onnxruntime']}; load average "
+          f"{before['loadavg'][0]:.2f} before, {after['loadavg'][0]:.2f} after (1 min)")
+    if results:
+        print(f"\n  {'mode':<16} {'runtime med':>12} {'p95':>9} {'pytorch med':>12} {'p95':>9} {'pytorch/runtime':>16}")
     for r in results:
         name = r["mode"] + (f" eta={r['eta']:g}" if r["eta"] is not None else "")
         print(f"  {name:<16} {r['runtime']['median_ms']:>10.1f}ms {r['runtime']['p95_ms']:>7.1f}ms "
               f"{r['pytorch']['median_ms']:>10.1f}ms {r['pytorch']['p95_ms']:>7.1f}ms "
               f"{r['ratio_pytorch_over_runtime']:>15.2f}x")
-    trace = next((r for r in results if r["mode"] == "trace"), results[0])
-    medians = _stage_medians(trace["stages"])
-    print(f"\n  runtime median per-stage times ({trace['mode']} mode)")
+    print("\n  ratio table (every figure measured side by side, interleaved on the same frames; ms unless marked)")
+    print(format_text(rows))
+    trace = next((r for r in results if r["mode"] == "trace"), None)
+    medians = trace["stage_medians_ms"] if trace else _stage_medians(
+        [r.timings_ms for r in collected.samples["rt_trace"].results])
+    print("\n  runtime median per-stage times (trace mode)")
     for name, ms in medians.items():
         print(f"  {name:<18} {ms:>8.2f} ms")
+    prof = collected.op_profile
+    if prof:
+        print(f"\n  onnxruntime profiler, heaviest graph {prof['graph']} ({prof['calls']} calls, {prof['threads']} "
+              f"threads): top {len(prof['ops'])} op types by kernel time")
+        for o in prof["ops"]:
+            print(f"  {o['op_type']:<30} {o['ms_per_call']:>8.3f} ms/call {100 * o['share']:>6.1f}%  "
+                  f"{o['calls'] // prof['calls']:>4} nodes")
+    if args.markdown:
+        Path(args.markdown).write_text(
+            f"Measured by `awam bench` on {after['cpu']} ({after['cpus']} cpus), {args.threads} onnxruntime threads, "
+            f"{args.frames} frames of {scenes.name}, load average {after['loadavg'][0]:.2f}.\n\n"
+            + format_markdown(rows) + "\n")
     if args.json_out:
-        out = [{k: v for k, v in r.items() if k != "stages"} | {"stage_medians_ms": _stage_medians(r["stages"])}
-               for r in results]
-        Path(args.json_out).write_text(json.dumps({"bundle": args.bundle, "threads": args.threads,
-                                                   "frames": args.frames, "results": out}, indent=1) + "\n")
+        Path(args.json_out).write_text(json.dumps({
+            "bundle": args.bundle, "threads": args.threads, "frames": args.frames, "scenes": str(scenes),
+            "machine": {"before": before, "after": after}, "results": results,
+            "ratios": [r.to_dict() for r in rows], "op_profile": prof}, indent=1) + "\n")
     return 0
 
 
@@ -129,7 +151,7 @@ def _profile(args) -> int:
     from calibration.trace_cli import run_trace
     from calibration.traces import load_trace
 
-    scenes = Path(args.scenes) if args.scenes else Path(__file__).resolve().parents[1] / "scenes" / "fixtures"
+    scenes = Path(args.scenes) if args.scenes else FIXTURE_SCENES
     with tempfile.TemporaryDirectory() as tmp:
         trace_path = Path(tmp) / "profile.jsonl"
         run_trace(args.bundle, scenes, trace_path, threads=args.threads, evaluate=False)

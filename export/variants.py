@@ -100,16 +100,23 @@ class GraphChoice:
 
 
 def graph_plan(bundle, variant: str, overrides: dict[str, str] | None = None) -> dict[str, tuple[str, str]]:
-    """graph name -> (kind, choice) for every graph of the manifest; `overrides` {name: choice} win."""
+    """graph name -> (kind, choice) for every graph of the manifest; `overrides` {name or fnmatch pattern:
+    choice} win, later ones over earlier."""
     if variant not in VARIANTS:
         raise VariantError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    from fnmatch import fnmatchcase
+
     overrides = dict(overrides or {})
-    unknown = sorted(set(overrides) - set(bundle.graphs))
+    unknown = sorted(p for p in overrides if not any(fnmatchcase(n, p) for n in bundle.graphs))
     if unknown:
-        raise VariantError(f"--graph names {unknown}, which the bundle has not (graphs: {', '.join(bundle.graphs)})")
+        raise VariantError(f"--graph names {unknown}, which match no graph of the bundle "
+                           f"(graphs: {', '.join(bundle.graphs)})")
     plan = {}
     for name, spec in bundle.graphs.items():
-        choice = overrides.get(name, PLANS[variant].get(spec.kind, "fp32"))
+        choice = PLANS[variant].get(spec.kind, "fp32")
+        for pattern, wanted in overrides.items():  # later patterns win
+            if fnmatchcase(name, pattern):
+                choice = wanted
         if choice not in CHOICES:
             raise VariantError(f"graph {name}: choice must be one of {', '.join(CHOICES)}, got {choice!r}")
         plan[name] = (spec.kind, choice)

@@ -19,6 +19,7 @@ examples:
   awam verify B --checkpoint random-init:tiny:0      # PyTorch vs onnxruntime
   awam verify B --checkpoint model.safetensors --seeds 4 --json
   awam verify B                                      # fixtures only, no torch needed
+  awam verify B2 --against B --scenes DIR            # a variant vs its fp32 parent on the task
 """
 
 
@@ -34,6 +35,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="end-to-end trajectory tolerance in metres (default: 0.01)")
     parser.add_argument("--q-tol", type=float, default=0.05, help="end-to-end Q tolerance in points (default: 0.05)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--against", metavar="PARENT",
+                        help="task-level parity of BUNDLE (a variant) against PARENT on --scenes (export.against)")
+    parser.add_argument("--scenes", metavar="DIR", help="scenes for --against")
+    parser.add_argument("--eta", type=float, default=None, help="eta of the routing replay (default: PARENT's)")
+    parser.add_argument("--limit", type=int, default=None, help="--against on the first N scenes only")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads for --against (default 1)")
 
 
 def _print(report: dict, as_json: bool, formatter) -> None:
@@ -43,6 +50,8 @@ def _print(report: dict, as_json: bool, formatter) -> None:
 def run(args) -> int:
     from runtime.bundle import BundleError
 
+    if args.against is not None:
+        return _run_against(args)
     if args.checkpoint is None:
         from runtime.fixtures_check import check_bundle_fixtures, format_report
 
@@ -74,4 +83,23 @@ def run(args) -> int:
         print(f"awam verify: refused {args.bundle}: {exc}", file=sys.stderr)
         return 2
     _print(report, args.json, format_report)
+    return 0 if report["ok"] else 1
+
+
+def _run_against(args) -> int:
+    from export.against import format_against, verify_against
+
+    if args.scenes is None or args.checkpoint is not None:
+        print("awam verify: --against PARENT needs --scenes DIR and takes no --checkpoint", file=sys.stderr)
+        return 2
+    if args.limit is not None and args.limit < 1 or args.threads < 1:
+        print("awam verify: --limit and --threads must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        report = verify_against(args.bundle, args.against, args.scenes, eta=args.eta, threads=args.threads,
+                                limit=args.limit)
+    except ValueError as exc:  # BundleError, SceneFileError
+        print(f"awam verify: refused: {exc}", file=sys.stderr)
+        return 2
+    _print(report, args.json, format_against)
     return 0 if report["ok"] else 1
