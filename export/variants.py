@@ -53,29 +53,31 @@ CHOICES = ("fp32", "fp16", "int8-dynamic", "int8-qdq")
 PLANS: dict[str, dict[str, str]] = {
     "fp16": {"segment": "fp16", "head": "fp16", "scorer_image": "fp16", "text_encoder": "fp16",
              "image_encoder": "fp16", "prologue": "fp16", "scorer_traj": "fp16"},
-    "int8-dynamic": {"segment": "int8-dynamic", "head": "int8-dynamic"},
-    "int8-qdq": {"segment": "int8-qdq", "head": "int8-qdq"},
+    "int8-dynamic": {"segment": "int8-dynamic"},
+    "int8-qdq": {"segment": "int8-qdq"},
 }
 """Variant -> graph kind -> choice; kinds not listed stay fp32 (copied byte for byte).
 
-int8 leaves the scorer (its image graph and the tiny trajectory graph, whose Q decides the routing),
-the image encoder (5 small convolutions) and the prologue fp32: measured on the tiny default model, they
-are under 10% of the full path, and quantizing the scorer moves Q and so the routing."""
+int8 quantizes the backbone segments only (measured on the tiny default model, fixture frame 0 and the 24
+fixture scenes): int8 heads, whose five unrolled DDIM steps feed each step's error into the next, moved
+trajectories by up to 0.5 m (dynamic) and 13 m (QDQ), and with them Q and the routing (75% agreement);
+with the heads fp32 the same scenes give 0.03 m p99 and 0.24 points p99 of Q. The scorer (its Q decides
+the routing), the image encoder (5 small convolutions) and the prologue stay fp32 as well."""
 
 TASK_TOLERANCES: dict[str, dict[str, float]] = {
     "fp16": {"trajectory_p99_m": 0.05, "q_p99_points": 0.5, "routing_agreement_min": 0.99,
              "score_mean_abs_points": 0.1},
-    "int8-dynamic": {"trajectory_p99_m": 1.0, "q_p99_points": 3.0, "routing_agreement_min": 0.98,
+    "int8-dynamic": {"trajectory_p99_m": 0.2, "q_p99_points": 1.0, "routing_agreement_min": 0.98,
                      "score_mean_abs_points": 0.5},
-    "int8-qdq": {"trajectory_p99_m": 1.0, "q_p99_points": 3.0, "routing_agreement_min": 0.98,
+    "int8-qdq": {"trajectory_p99_m": 0.2, "q_p99_points": 1.0, "routing_agreement_min": 0.98,
                  "score_mean_abs_points": 0.5},
 }
 """Task-level tolerances of `awam verify B2 --against B` per variant, written into the variant manifest.
 
 routing_agreement_min and score_mean_abs_points are the issue's acceptance targets for int8 (routing
 agreement >= 98%, mean true score within 0.5 points of fp32); the trajectory and Q limits (p99 over
-every exit's poses / every exit's Q) are what a routing-preserving variant stays within on the tiny default
-model. fp16 is held to tighter numbers: it should be near-lossless."""
+every exit's poses / every exit's Q) are about 5x what the segments-only int8 variants measured on the
+fixture scenes (0.03 m, 0.24 points). fp16 is held to tighter numbers: it should be near-lossless."""
 
 FIXTURE_MARGIN = 2.0
 

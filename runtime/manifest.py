@@ -174,6 +174,26 @@ def _check_file_entry(c: _Checker, entry, where: str) -> None:
         c.fail(f"{where}.size", "must be >= 0")
 
 
+VARIANT_NAMES = ("fp32", "fp16", "int8-dynamic", "int8-qdq")
+
+
+def _check_variant(c: _Checker, data: dict, graphs: dict) -> None:
+    """Optional `variant` (export.variants, docs/bundle.md): absent means an fp32 export."""
+    variant = c.get(data, "variant", dict, "", optional=True)
+    if variant is None:
+        return
+    name = c.get(variant, "name", str, "variant")
+    if name is not None and name not in VARIANT_NAMES:
+        c.fail("variant.name", f"{name!r} is not one of {', '.join(VARIANT_NAMES)}")
+    for graph, entry in (c.get(variant, "graphs", dict, "variant", optional=True) or {}).items():
+        if graph not in graphs:
+            c.fail(f"variant.graphs.{graph}", "names a graph the manifest's graph table does not list")
+        elif not isinstance(entry, dict) or entry.get("choice") not in VARIANT_NAMES:
+            c.fail(f"variant.graphs.{graph}.choice", f"expected one of {', '.join(VARIANT_NAMES)}")
+    for key, value in (c.get(variant, "tolerances", dict, "variant", optional=True) or {}).items():
+        _check_number(c, value, f"variant.tolerances.{key}", low=0)
+
+
 def check_manifest(data: dict) -> list[str]:
     """Problems with a parsed manifest, each 'key.path: what is wrong'; [] when valid."""
     c = _Checker()
@@ -282,6 +302,7 @@ def check_manifest(data: dict) -> list[str]:
     c.get(data, "latency_profile", dict, "", nullable=True)
 
     graphs = c.get(data, "graphs", dict, "") or {}
+    _check_variant(c, data, graphs)
     if exits_ok and "graphs" in data:
         expected = expected_graphs(exits, text_graph)
         for name in sorted(set(expected) - set(graphs)):
