@@ -6,8 +6,8 @@ from scenes.evaluator import COLUMNS, components, evaluate
 from scenes.synthetic import TIMES_S, straight, straight_road_scene
 
 
-def score_one(scene, trajectory):
-    result = evaluate(scene, trajectory[None])
+def score_one(scene, trajectory, ep_reference="expert"):
+    result = evaluate(scene, trajectory[None], ep_reference=ep_reference)
     return {name: float(value[0]) for name, value in result.items()}
 
 
@@ -103,7 +103,7 @@ def test_ttc_fails_when_closing_in_on_a_stopped_vehicle():
 def test_candidates_are_scored_independently_and_bad_input_is_refused():
     scene = straight_road_scene()
     single = score_one(scene, straight(8.0))["score"]
-    batch = evaluate(scene, np.stack([straight(8.0), straight(20.0), straight(10.0, y_m=30.0)]))
+    batch = evaluate(scene, np.stack([straight(8.0), straight(20.0), straight(10.0, y_m=30.0)]), ep_reference="expert")
     assert batch["score"][0] == pytest.approx(single)
     with pytest.raises(ValueError, match="8, 3"):
         evaluate(scene, np.zeros((2, 6, 3), np.float32))
