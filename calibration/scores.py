@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.navsim_csv import CsvScores, Excluded, read_navsim_csv
+from calibration.navsim_csv import CsvError, CsvScores, Excluded, read_navsim_csv
 from calibration.traces import Trace
 
 SCORES_FORMAT = "awam-scores"
@@ -31,6 +31,7 @@ class JoinReport:
     not_in_trace: list[str] = field(default_factory=list)
     summary_rows: int = 0
     formats: dict[int, str] = field(default_factory=dict)
+    nan_extended_comfort: int = 0  # kept v2 rows whose two_frame_extended_comfort is NaN (valid, see navsim_csv)
 
     @property
     def excluded_scenes(self) -> int:
@@ -40,6 +41,7 @@ class JoinReport:
         return {"source": self.source, "kept": self.kept, "trace_scenes": self.trace_scenes,
                 "excluded_scenes": self.excluded_scenes, "summary_rows_skipped": self.summary_rows,
                 "formats": {str(k): v for k, v in self.formats.items()},
+                "nan_extended_comfort_rows": self.nan_extended_comfort,
                 "excluded_rows": [vars(e) for e in self.excluded_rows],
                 "missing_from_exit": {str(k): v for k, v in self.missing_from_exit.items()},
                 "not_in_trace": self.not_in_trace}
@@ -50,6 +52,9 @@ class JoinReport:
             lines.append("  formats: " + ", ".join(f"B{k}: {v}" for k, v in self.formats.items()))
         if self.summary_rows:
             lines.append(f"  {self.summary_rows} summary row(s) skipped")
+        if self.nan_extended_comfort:
+            lines.append(f"  {self.nan_extended_comfort} v2 row(s) kept with NaN two_frame_extended_comfort "
+                         "(NAVSIM drops that metric's weight)")
         if self.excluded_rows:
             lines.append(f"  {len(self.excluded_rows)} invalid row(s) excluded:")
             lines += [f"    {e}" for e in self.excluded_rows[:limit]]
@@ -105,6 +110,10 @@ def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False) 
         report.excluded_rows += parsed.excluded
         report.summary_rows += parsed.summary_rows
         report.formats[e] = parsed.format
+        report.nan_extended_comfort += parsed.nan_extended_comfort
+    if len(set(report.formats.values())) > 1:
+        listing = ", ".join(f"B{e}={files[e]} ({f})" for e, f in sorted(report.formats.items()))
+        raise CsvError(f"per-exit NAVSIM CSVs of different formats: {listing}; score every exit with one NAVSIM version")
     return join(trace, per_exit, report.source, report)
 
 

@@ -45,6 +45,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     score.add_argument("--candidates", default="expert,constant-velocity,hard-brake",
                        help="comma-separated built-in candidates (expert, constant-velocity, hard-brake)")
     score.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    score.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
+                       help="NAVSIM v1.1 PDM score or v2.2 extended PDM score (scenes/README.md)")
+    score.add_argument("--ep-reference", choices=("pdm", "expert"), default="pdm",
+                       help="EP reference: the PDM-Closed-style planner (NAVSIM) or the logged expert")
     score.add_argument("--bench", type=int, metavar="N", default=0,
                        help="also time the evaluator on N perturbed expert candidates and print candidates/s")
 
@@ -172,8 +176,10 @@ def _show(args) -> int:
 
 
 def _score(args) -> int:
-    from scenes.evaluator import COLUMNS, evaluate
+    from scenes.evaluator import COLUMNS, EPDMS_COLUMNS, evaluate
     from scenes.io import iter_scenes, load_scene, scene_paths
+
+    columns = EPDMS_COLUMNS if args.metric == "epdms" else COLUMNS
 
     target = Path(args.scene)
     if target.is_dir():
@@ -184,23 +190,23 @@ def _score(args) -> int:
 
         names = [n.strip() for n in args.candidates.split(",") if n.strip()]
         total = len(scene_paths(target))
-        result = summarize(progress(iter_scenes(target), total, "scoring"), names)
+        result = summarize(progress(iter_scenes(target), total, "scoring"), names, args.metric, args.ep_reference)
         if args.json:
             print(json.dumps(result, indent=2))
         else:
             print(f"{result['scenes']} scenes; scenarios: " + ", ".join(f"{k} {v}" for k, v in result["scenarios"].items()))
             print("commands: " + ", ".join(f"{k} {v}" for k, v in result["commands"].items()))
-            _print_table(list(result["candidates"]), [result["candidates"][n] for n in result["candidates"]], COLUMNS)
+            _print_table(list(result["candidates"]), [result["candidates"][n] for n in result["candidates"]], columns)
         return 0
     scene = load_scene(target)
     trajectories, labels = _candidates(scene, args)
-    result = evaluate(scene, trajectories)
-    rows = [{column: float(result[column][k]) for column in COLUMNS} for k in range(len(labels))]
+    result = evaluate(scene, trajectories, metric=args.metric, ep_reference=args.ep_reference)
+    rows = [{column: float(result[column][k]) for column in columns} for k in range(len(labels))]
     if args.json:
         print(json.dumps({"scene_id": scene.scene_id, "candidates": dict(zip(labels, rows))}, indent=2))
     else:
         print(f"{scene.scene_id} ({scene.scenario}, command {scene.command_name})")
-        _print_table(labels, rows, COLUMNS)
+        _print_table(labels, rows, columns)
     if args.bench:
         print(f"evaluator: {_bench(scene, args.bench):.0f} candidates/s ({args.bench} candidates per call)")
     return 0
@@ -211,7 +217,7 @@ def _bench(scene, count: int) -> float:
 
     rng = np.random.default_rng(0)
     candidates = (scene.expert_trajectory[None] + rng.normal(0.0, 1.0, (count, 8, 3)) * [1.0, 1.0, 0.05]).astype(np.float32)
-    evaluate(scene, candidates[:2])  # build the scene's rasters once, as training and calibration do
+    evaluate(scene, candidates[:2])  # build the rasters and the PDM-Closed reference once, as training does
     best = float("inf")
     for _ in range(3):
         start = time.perf_counter()
@@ -225,6 +231,8 @@ def _print_table(labels, rows, columns) -> None:
              "time_to_collision_within_bound": "TTC", "comfort": "C", "driving_direction_compliance": "DDC",
              "score": "score"}
     width = max(12, max(len(label) for label in labels) + 2)
+    short.update({"traffic_light_compliance": "TLC", "lane_keeping": "LK", "history_comfort": "HC",
+                  "two_frame_extended_comfort": "EC"})
     print(f"{'candidate':<{width}}" + "".join(f"{short[c]:>7}" for c in columns))
     for label, row in zip(labels, rows):
         print(f"{label:<{width}}" + "".join(f"{row[c]:7.3f}" for c in columns))

@@ -10,8 +10,8 @@ from calibration.traces import load_trace
 V1_HEADER = ",token,valid," + ",".join(FORMATS["v1.1"]) + ",score"
 V1_0_HEADER = (",token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,"
                "ego_progress,time_to_collision_within_bound,comfort,score")
-V2_HEADER = ",token,valid," + ",".join(FORMATS["v2-one-stage"]) + ",score"
-V2_TWO_HEADER = ",token,valid," + ",".join(FORMATS["v2-two-stage"]) + ",score"
+V2_HEADER = ",token,valid," + ",".join(FORMATS["v2.1-one-stage"]) + ",score"
+V2_TWO_HEADER = ",token,valid," + ",".join(FORMATS["v2.2-two-stage"]) + ",score"
 
 
 def _v1_row(i, token, score, valid="True", metrics=None):
@@ -52,11 +52,12 @@ def test_v2_one_stage_nan_and_range(tmp_path):
         f"3,average_all_frames,True,{ok},0.9",
     ])
     parsed = read_navsim_csv(f)
-    assert parsed.format == "v2-one-stage" and parsed.scores == {"t1": 0.95} and parsed.summary_rows == 1
+    assert parsed.format == "v2.1-one-stage" and parsed.summary_rows == 1
+    # a NaN two_frame_extended_comfort is valid in v2 (NAVSIM drops its weight): kept and counted
+    assert parsed.scores == {"t1": 0.95, "t2": 0.9} and parsed.nan_extended_comfort == 1
     reasons = {e.token: e.reason for e in parsed.excluded}
-    assert "NaN in column(s) ['two_frame_extended_comfort']" == reasons["t2"]
     assert reasons["t3"].startswith("out of range [0, 1]: score=1.7")
-    with pytest.raises(CsvError, match=r"v2.csv:3: token 't2': NaN"):
+    with pytest.raises(CsvError, match=r"v2.csv:4: token 't3': out of range"):
         read_navsim_csv(f, strict=True)
 
 
@@ -72,7 +73,7 @@ def test_v2_two_stage_rows_fill_one_stage(tmp_path):
         f"6,extended_pdm_score_combined,True,{empty},{empty},0.72",
     ])
     parsed = read_navsim_csv(f)
-    assert parsed.format == "v2-two-stage" and parsed.summary_rows == 3
+    assert parsed.format == "v2.2-two-stage" and parsed.summary_rows == 3
     assert parsed.scores == {"s1": 0.9, "s2": 0.8} and parsed.stage == {"s1": 1, "s2": 2}
     assert {e.token: e.reason for e in parsed.excluded} == {"s3": "fills both stages' columns",
                                                            "s4": "fills neither stage's columns"}
@@ -91,11 +92,11 @@ def test_duplicate_tokens_are_excluded_or_refused(tmp_path):
 @pytest.mark.parametrize("header, rows, message", [
     (",token,valid,no_at_fault_collisions,score", ["0,a,True,1.0,0.5"],
      r"bad.csv:1: header matches no NAVSIM format; closest .* lacks column\(s\)"),
-    (",token,no_at_fault_collisions,score", [], r"bad.csv:1: not a NAVSIM PDM-score CSV: missing column\(s\) \['valid'\]"),
+    (",token,no_at_fault_collisions,score", ["0,a,1.0,0.5"], r"bad.csv:1: not a NAVSIM PDM-score CSV: missing column\(s\) \['valid'\]"),
     (V1_HEADER, ["0,a,True,1.0,1.0"], r"bad.csv:2: 5 fields, the header has 10"),
     (V1_HEADER, [_v1_row(0, "a", 0.5, metrics=["1.0", "yes", "1", "1", "1", "1"])],
      r"bad.csv:2, column 'drivable_area_compliance': not a number: 'yes'"),
-    (V1_HEADER, [_v1_row(0, "a", 0.5, valid="maybe")], r"bad.csv:2, column 'valid': expected True or False"),
+    (V1_HEADER, [_v1_row(0, "a", 0.5, valid="maybe")], r"bad.csv:2, column 'valid': expected True/False or 1.0/0.0"),
     ("", [], r"bad.csv:1: empty file"),
 ])
 def test_malformed_files_are_refused_naming_file_line_column(tmp_path, header, rows, message):
