@@ -43,18 +43,20 @@ class ScoredTrace:
 
 
 def load_scored_trace(trace_path, *, scores_file=None, navsim_csv: dict[int, str] | None = None,
-                      strict_csv: bool = False) -> ScoredTrace:
+                      strict_csv: bool = False, metric: str = "pdms") -> ScoredTrace:
     """Trace + true scores from a scores file, NAVSIM CSVs ({exit: path}) or the trace's own evaluator
-    scores (default). Scenes without a score for every exit are excluded and named in the report."""
+    scores (default), under `metric` ("pdms": NAVSIM v1.1 PDM score, "epdms": v2.2 extended PDM score;
+    NAVSIM CSVs must be of that metric's versions). Scenes without a score for every exit are excluded and
+    named in the report."""
     trace = load_trace(trace_path)
     if scores_file is not None and navsim_csv:
         raise ValueError("give either a scores file or NAVSIM CSVs, not both")
     if scores_file is not None:
         sub, s, rep = score_sources.from_scores_file(trace, scores_file)
     elif navsim_csv:
-        sub, s, rep = score_sources.from_navsim_csvs(trace, navsim_csv, strict=strict_csv)
+        sub, s, rep = score_sources.from_navsim_csvs(trace, navsim_csv, strict=strict_csv, metric=metric)
     else:
-        sub, s, rep = score_sources.from_trace(trace)
+        sub, s, rep = score_sources.from_trace(trace, metric)
     if len(sub) == 0:
         raise ValueError(rep.format() + "\nno scene has a true score for every exit; nothing to calibrate")
     return ScoredTrace(sub, s, rep)

@@ -16,6 +16,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--scores", help="awam-scores JSON file (default: the evaluator scores inside the trace)")
     src.add_argument("--navsim-csv", action="append", metavar="EXIT=FILE", default=[],
                      help="NAVSIM PDM-score CSV of one exit, e.g. 15=pdm_b15.csv; repeat once per exit")
+    parser.add_argument("--metric", choices=("pdms", "epdms"), default="pdms",
+                        help="true score to select on: NAVSIM v1.1 PDMS or v2.2 EPDMS (trace true_score / "
+                             "true_score_epdms; NAVSIM CSVs must be of that metric's versions)")
     parser.add_argument("--strict-csv", action="store_true", help="refuse CSVs with any invalid row instead of excluding it")
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--budget-ms", type=float, help="latency budget: highest mean score whose --stat fits")
@@ -82,14 +85,15 @@ def run(args) -> int:
         if not (Path(args.bundle) / "manifest.json").is_file():
             raise ValueError(f"{args.bundle}: not a bundle directory (no manifest.json)")
         scored = load_scored_trace(args.traces, scores_file=args.scores, navsim_csv=_navsim_files(args.navsim_csv),
-                                   strict_csv=args.strict_csv)
+                                   strict_csv=args.strict_csv, metric=args.metric)
         print(scored.report.format())
         table = build_table(scored, candidate_etas(scored.trace.q, _grid(args.grid)))
         shown = [float(x) for x in args.show_eta.split(",") if x.strip()]
     except (ValueError, TraceError, CsvError, ManifestError, OSError) as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
-    out = {"trace": args.traces, "trace_sha256": scored.trace.sha256, "scores": scored.report.to_dict(),
+    out = {"trace": args.traces, "trace_sha256": scored.trace.sha256, "metric": args.metric,
+           "scores": scored.report.to_dict(),
            "table": table.to_json()}
     choice, err = None, None
     try:

@@ -93,15 +93,19 @@ def join(trace: Trace, per_exit: dict[int, dict[str, float]], source: str,
     return sub, scores.reshape(len(sub), len(trace.exits)), report
 
 
-def from_trace(trace: Trace) -> tuple[Trace, np.ndarray, JoinReport]:
-    """Evaluator scores stored in the trace; scenes with any missing exit score are excluded."""
-    per_exit = {e: {s: float(trace.true_score[i, j]) for i, s in enumerate(trace.scene_ids)
-                    if not math.isnan(trace.true_score[i, j])} for j, e in enumerate(trace.exits)}
-    return join(trace, per_exit, f"{trace.path} (evaluator scores in the trace)")
+def from_trace(trace: Trace, metric: str = "pdms") -> tuple[Trace, np.ndarray, JoinReport]:
+    """Evaluator scores of `metric` ("pdms" or "epdms") stored in the trace; scenes with any missing exit
+    score are excluded (a version-1 trace has no EPDMS)."""
+    true = trace.true_scores(metric)
+    per_exit = {e: {s: float(true[i, j]) for i, s in enumerate(trace.scene_ids)
+                    if not math.isnan(true[i, j])} for j, e in enumerate(trace.exits)}
+    return join(trace, per_exit, f"{trace.path} (evaluator {metric.upper()} scores in the trace)")
 
 
-def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False) -> tuple[Trace, np.ndarray, JoinReport]:
-    """One NAVSIM CSV per exit ({exit: path}), joined by token = scene id."""
+def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False,
+                     metric: str | None = None) -> tuple[Trace, np.ndarray, JoinReport]:
+    """One NAVSIM CSV per exit ({exit: path}), joined by token = scene id. With `metric`, the files must
+    hold it: v1.x layouts carry the PDMS, v2.x the EPDMS."""
     report = JoinReport("NAVSIM CSVs " + ", ".join(f"B{e}={p}" for e, p in sorted(files.items())))
     per_exit: dict[int, dict[str, float]] = {}
     for e, path in sorted(files.items()):
@@ -114,6 +118,11 @@ def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False) 
     if len(set(report.formats.values())) > 1:
         listing = ", ".join(f"B{e}={files[e]} ({f})" for e, f in sorted(report.formats.items()))
         raise CsvError(f"per-exit NAVSIM CSVs of different formats: {listing}; score every exit with one NAVSIM version")
+    if metric is not None:
+        for e, fmt in sorted(report.formats.items()):
+            held = "pdms" if fmt.startswith("v1") else "epdms"
+            if held != metric:
+                raise CsvError(f"{files[e]}: a {fmt} CSV holds the {held.upper()}, but --metric {metric} was asked")
     return join(trace, per_exit, report.source, report)
 
 

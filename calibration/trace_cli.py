@@ -96,6 +96,8 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
         print("awam trace: scenes.evaluator is not available; traces carry no true scores (use --navsim-csv "
               "or --scores in awam calibrate)", file=sys.stderr)
     header["evaluator"] = "scenes.evaluator" if evaluator is not None else None
+    if evaluator is not None:  # what true_score / true_score_epdms hold (docs/traces.md, scenes/README.md)
+        header["evaluator_metrics"] = {"true_score": "pdms", "true_score_epdms": "epdms", "ep_reference": "pdm"}
     paths = scene_paths(scenes_dir)
     writer = TraceWriter(out, header)
     try:
@@ -137,16 +139,17 @@ def record_from_result(scene_id: str, seed: int, exits: list[int], result, evalu
     missing += [f"{s}@{e}" for e in exits for s in EXIT_STAGES if f"{s}@{e}" not in result.timings_ms]
     if missing:
         raise TraceError(f"scene {scene_id}: the runtime reported no time for stage(s) {missing}")
-    true = None
+    true = true_epdms = None
     if evaluator is not None:
-        scored = evaluator.evaluate(scene, trajs)
-        true = [float(v) for v in np.asarray(scored["score"], dtype=np.float64).reshape(len(exits))]
-        true = [v if math.isfinite(v) else None for v in true]
+        scored = evaluator.evaluate_all(scene, trajs)
+        true, true_epdms = ([v if math.isfinite(v) else None
+                             for v in np.asarray(scored[m]["score"], dtype=np.float64).reshape(len(exits)).tolist()]
+                            for m in ("pdms", "epdms"))
     return make_record(
         scene_id=scene_id, seed=seed, exits=exits, trajectories=trajs,
         components=np.stack([by_exit[e].components for e in exits]), q=[by_exit[e].q for e in exits],
         exit_ms={e: {s: result.timings_ms[f"{s}@{e}"] for s in EXIT_STAGES} for e in exits},
-        common_ms={k: result.timings_ms[k] for k in COMMON_STAGES}, true_scores=true,
+        common_ms={k: result.timings_ms[k] for k in COMMON_STAGES}, true_scores=true, true_scores_epdms=true_epdms,
         extra={"total_ms": float(result.total_ms), "selected_exit": int(result.selected_exit)})
 
 

@@ -16,7 +16,11 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "awam-trace"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Version 2 adds the optional per-exit `true_score_epdms` (NAVSIM v2.2 EPDMS) next to `true_score`
+(v1.1 PDMS); version-1 files still read (their EPDMS is NaN). docs/traces.md."""
+TRUE_SCORE_KEYS = {"pdms": "true_score", "epdms": "true_score_epdms"}
 COMMON_STAGES = ("preprocess", "text", "image_encoder", "prologue", "scorer_image")
 """Stages run once per frame, before or beside the first exit (names of PlanResult.timings_ms)."""
 EXIT_STAGES = ("segment", "head", "scorer_traj")
@@ -33,7 +37,8 @@ class Trace:
 
     q [n, J] predicted quality Q (0-100) per exit; components [n, J, 6]; trajectories [n, J, 8, 3];
     exit_ms [n, J, 3] measured times of EXIT_STAGES per exit; common_ms [n, len(stages)];
-    true_score [n, J] in [0, 1] or NaN where the trace carries no evaluator score; seeds [n].
+    true_score [n, J] in [0, 1] or NaN where the trace carries no evaluator score; seeds [n];
+    true_score_epdms [n, J] the same for the EPDMS (NaN in version-1 traces).
     """
 
     path: str
@@ -47,6 +52,17 @@ class Trace:
     common_ms: np.ndarray
     true_score: np.ndarray
     sha256: str = ""
+    true_score_epdms: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.true_score_epdms is None:
+            self.true_score_epdms = np.full(self.true_score.shape, np.nan)
+
+    def true_scores(self, metric: str = "pdms") -> np.ndarray:
+        """[n, J] evaluator scores of `metric` ("pdms" or "epdms")."""
+        if metric not in TRUE_SCORE_KEYS:
+            raise ValueError(f"metric must be one of {', '.join(TRUE_SCORE_KEYS)}, got {metric!r}")
+        return self.true_score if metric == "pdms" else self.true_score_epdms
 
     @property
     def exits(self) -> list[int]:
@@ -74,7 +90,7 @@ class Trace:
         idx = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else np.asarray(keep, dtype=int)
         return Trace(self.path, self.header, [self.scene_ids[i] for i in idx], self.seeds[idx], self.q[idx],
                      self.components[idx], self.trajectories[idx], self.exit_ms[idx], self.common_ms[idx],
-                     self.true_score[idx], self.sha256)
+                     self.true_score[idx], self.sha256, self.true_score_epdms[idx])
 
 
 def make_header(*, bundle_manifest_sha256: str, exits, stages=COMMON_STAGES, **extra) -> dict:
@@ -86,9 +102,9 @@ def make_header(*, bundle_manifest_sha256: str, exits, stages=COMMON_STAGES, **e
 
 
 def make_record(*, scene_id: str, seed: int, exits, trajectories, components, q, exit_ms: dict,
-                common_ms: dict, true_scores=None, extra: dict | None = None) -> dict:
+                common_ms: dict, true_scores=None, true_scores_epdms=None, extra: dict | None = None) -> dict:
     """One scene line. trajectories [J, 8, 3]; components [J, 6]; q [J]; exit_ms {exit: {stage: ms}};
-    common_ms {stage: ms}; true_scores [J] in [0, 1] or None."""
+    common_ms {stage: ms}; true_scores / true_scores_epdms [J] in [0, 1] (None entries allowed) or None."""
     rows = []
     for j, e in enumerate(exits):
         row = {"exit": int(e), "q": float(q[j]),
@@ -97,6 +113,8 @@ def make_record(*, scene_id: str, seed: int, exits, trajectories, components, q,
                "ms": {s: float(exit_ms[e][s]) for s in EXIT_STAGES}}
         if true_scores is not None:
             row["true_score"] = None if true_scores[j] is None else float(true_scores[j])
+        if true_scores_epdms is not None:
+            row["true_score_epdms"] = None if true_scores_epdms[j] is None else float(true_scores_epdms[j])
         rows.append(row)
     record = {"scene_id": str(scene_id), "seed": int(seed), "common_ms": {k: float(v) for k, v in common_ms.items()},
               "exits": rows}
@@ -113,8 +131,9 @@ def dumps(obj: dict) -> str:
 def validate_header(header, where: str) -> dict:
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise TraceError(f"{where}: not an awam trace (header 'format' must be '{FORMAT}')")
-    if header.get("version") != VERSION:
-        raise TraceError(f"{where}: trace version {header.get('version')!r} is not supported (this reader: {VERSION})")
+    if header.get("version") not in READABLE_VERSIONS:
+        raise TraceError(f"{where}: trace version {header.get('version')!r} is not supported "
+                         f"(this reader: {', '.join(map(str, READABLE_VERSIONS))})")
     exits = header.get("exits")
     if (not isinstance(exits, list) or not exits or not all(isinstance(e, int) and not isinstance(e, bool) for e in exits)
             or exits != sorted(set(exits)) or exits[0] < 1):
@@ -170,8 +189,9 @@ def validate_record(record, header: dict, where: str) -> dict:
             raise TraceError(f"{where}: exits[{e}].ms must have exactly {list(EXIT_STAGES)}")
         for k, v in ms.items():
             _finite(v, where, f"exits[{e}].ms.{k}", 0.0)
-        if r.get("true_score") is not None:
-            _finite(r["true_score"], where, f"exits[{e}].true_score", 0.0, 1.0)
+        for key in TRUE_SCORE_KEYS.values():
+            if r.get(key) is not None:
+                _finite(r[key], where, f"exits[{e}].{key}", 0.0, 1.0)
     return record
 
 
@@ -230,10 +250,10 @@ def load_trace(path) -> Trace:
     exit_ms = np.array([[[x["ms"][s] for s in EXIT_STAGES] for x in r["exits"]] for r in records],
                        dtype=np.float64).reshape(n, J, len(EXIT_STAGES))
     common = np.array([[r["common_ms"][s] for s in header["stages"]] for r in records], dtype=np.float64).reshape(n, S)
-    true = np.array([[np.nan if x.get("true_score") is None else x["true_score"] for x in r["exits"]] for r in records],
-                    dtype=np.float64).reshape(n, J)
+    true, true_epdms = (np.array([[np.nan if x.get(key) is None else x[key] for x in r["exits"]] for r in records],
+                                 dtype=np.float64).reshape(n, J) for key in TRUE_SCORE_KEYS.values())
     return Trace(str(path), header, [r["scene_id"] for r in records], np.array([r["seed"] for r in records], dtype=np.int64),
-                 q, comps, trajs, exit_ms, common, true, file_sha256(path))
+                 q, comps, trajs, exit_ms, common, true, file_sha256(path), true_epdms)
 
 
 class TraceWriter:
