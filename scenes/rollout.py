@@ -17,7 +17,7 @@ from scenes.frames import wrap_angle
 from scenes.scene import EVAL_HZ, EVAL_STATES, FUTURE_POSES, POSE_INTERVAL_S
 
 DT_S = 1.0 / EVAL_HZ
-HEADING_FROM_MOTION_MPS = 1.0
+HEADING_FROM_MOTION_MPS = 0.5
 SAVGOL_WINDOW = 15
 SAVGOL_ORDER = 2
 
@@ -72,34 +72,36 @@ def rollout_kinematics(trajectories: np.ndarray, velocity_mps: np.ndarray, yaw_r
     speed [N, 41] (its norm); lon_speed [N, 41] (velocity along the heading, the bicycle model's
     VELOCITY_X); lon_acc [N, 41] (central difference of lon_speed, the bicycle model's ACCELERATION_X);
     lat_acc [N, 41] = 0 (the kinematic bicycle writes ACCELERATION_Y = 0, navsim v1.1
-    batch_kinematic_bicycle.py L109). Headings: the direction of motion wherever the ego moves faster than
-    HEADING_FROM_MOTION_MPS (a bicycle's rear axle cannot move sideways), blended below that into a C1
-    cubic-Hermite interpolation of the knot headings (tangent at t = 0: `yaw_rate_rps`).
+    batch_kinematic_bicycle.py L109). Headings: at each knot the direction of motion where the ego moves
+    forward faster than HEADING_FROM_MOTION_MPS (a bicycle's rear axle cannot move sideways), the planned
+    heading when it (nearly) stands; a C1 cubic Hermite of those knot headings in between (tangent at t = 0:
+    `yaw_rate_rps`).
     """
     trajectories = np.asarray(trajectories, np.float64)
     n = trajectories.shape[0]
     knots = np.concatenate([np.zeros((n, 1, 3)), trajectories], axis=1)  # [N, 9, 3]
     v0 = np.asarray(velocity_mps, np.float64)
-    heading_knots = np.unwrap(knots[..., 2], axis=1)
-    tangents = _tangents(knots[..., :2], heading_knots[:, -1], v0)
+    planned_knots = np.unwrap(knots[..., 2], axis=1)
+    tangents = _tangents(knots[..., :2], planned_knots[:, -1], v0)
     pos, tan = _hermite_matrices(0)
     dpos, dtan = _hermite_matrices(1)
     xy = np.einsum("tk,nkd->ntd", pos, knots[..., :2]) + np.einsum("tk,nkd->ntd", tan, tangents)
     velocity = np.einsum("tk,nkd->ntd", dpos, knots[..., :2]) + np.einsum("tk,nkd->ntd", dtan, tangents)
+    # A kinematic bicycle's rear axle moves along its heading: at each knot the heading is the direction of
+    # the path's tangent where the ego moves forward faster than HEADING_FROM_MOTION_MPS (blended from the
+    # planned heading over the 1.5 m/s below it; never for backward motion), and a C1 cubic Hermite in
+    # between, so the yaw rate stays continuous as a tracked bicycle's does.
+    knot_speed = np.linalg.norm(tangents, axis=-1)
+    motion = wrap_angle(np.arctan2(tangents[..., 1], tangents[..., 0]) - planned_knots)
+    weight = np.clip((knot_speed - HEADING_FROM_MOTION_MPS) / 1.5, 0.0, 1.0) * (np.cos(motion) > 0)
+    weight[:, 0] = 0.0  # state 0 is the current pose (heading 0 in the ego frame)
+    heading_knots = planned_knots + weight * motion
     heading_tangents = np.zeros_like(heading_knots)
     heading_tangents[:, 0] = float(yaw_rate_rps)
     heading_tangents[:, 1:-1] = (heading_knots[:, 2:] - heading_knots[:, :-2]) / (2 * POSE_INTERVAL_S)
     heading_tangents[:, -1] = (heading_knots[:, -1] - heading_knots[:, -2]) / POSE_INTERVAL_S
-    planned = pos @ heading_knots.T
-    planned = planned.T + (tan @ heading_tangents.T).T
-    # A kinematic bicycle's rear axle moves along its heading: where the ego moves (> HEADING_FROM_MOTION_MPS)
-    # the heading is the direction of motion, blending to the planned heading as it stops.
+    heading = (pos @ heading_knots.T).T + (tan @ heading_tangents.T).T
     speed = np.linalg.norm(velocity, axis=-1)
-    motion = np.arctan2(velocity[..., 1], velocity[..., 0])
-    weight = np.clip(speed / HEADING_FROM_MOTION_MPS, 0.0, 1.0)
-    weight[:, 0] = 0.0  # state 0 is the current pose (heading 0 in the ego frame)
-    heading = planned + weight * wrap_angle(motion - planned)
-    heading = np.unwrap(heading, axis=1)
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
     lon_speed = np.einsum("ntd,ntd->nt", velocity, direction)
     lon_acc = np.gradient(lon_speed, DT_S, axis=1)
