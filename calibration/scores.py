@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.navsim_csv import CsvScores, Excluded, read_navsim_csv
+from calibration.navsim_csv import CsvError, CsvScores, Excluded, read_navsim_csv
 from calibration.traces import Trace
 
 SCORES_FORMAT = "awam-scores"
@@ -31,6 +31,7 @@ class JoinReport:
     not_in_trace: list[str] = field(default_factory=list)
     summary_rows: int = 0
     formats: dict[int, str] = field(default_factory=dict)
+    nan_extended_comfort: int = 0  # kept v2 rows whose two_frame_extended_comfort is NaN (valid, see navsim_csv)
 
     @property
     def excluded_scenes(self) -> int:
@@ -40,6 +41,7 @@ class JoinReport:
         return {"source": self.source, "kept": self.kept, "trace_scenes": self.trace_scenes,
                 "excluded_scenes": self.excluded_scenes, "summary_rows_skipped": self.summary_rows,
                 "formats": {str(k): v for k, v in self.formats.items()},
+                "nan_extended_comfort_rows": self.nan_extended_comfort,
                 "excluded_rows": [vars(e) for e in self.excluded_rows],
                 "missing_from_exit": {str(k): v for k, v in self.missing_from_exit.items()},
                 "not_in_trace": self.not_in_trace}
@@ -50,6 +52,9 @@ class JoinReport:
             lines.append("  formats: " + ", ".join(f"B{k}: {v}" for k, v in self.formats.items()))
         if self.summary_rows:
             lines.append(f"  {self.summary_rows} summary row(s) skipped")
+        if self.nan_extended_comfort:
+            lines.append(f"  {self.nan_extended_comfort} v2 row(s) kept with NaN two_frame_extended_comfort "
+                         "(NAVSIM drops that metric's weight)")
         if self.excluded_rows:
             lines.append(f"  {len(self.excluded_rows)} invalid row(s) excluded:")
             lines += [f"    {e}" for e in self.excluded_rows[:limit]]
@@ -88,15 +93,19 @@ def join(trace: Trace, per_exit: dict[int, dict[str, float]], source: str,
     return sub, scores.reshape(len(sub), len(trace.exits)), report
 
 
-def from_trace(trace: Trace) -> tuple[Trace, np.ndarray, JoinReport]:
-    """Evaluator scores stored in the trace; scenes with any missing exit score are excluded."""
-    per_exit = {e: {s: float(trace.true_score[i, j]) for i, s in enumerate(trace.scene_ids)
-                    if not math.isnan(trace.true_score[i, j])} for j, e in enumerate(trace.exits)}
-    return join(trace, per_exit, f"{trace.path} (evaluator scores in the trace)")
+def from_trace(trace: Trace, metric: str = "pdms") -> tuple[Trace, np.ndarray, JoinReport]:
+    """Evaluator scores of `metric` ("pdms" or "epdms") stored in the trace; scenes with any missing exit
+    score are excluded (a version-1 trace has no EPDMS)."""
+    true = trace.true_scores(metric)
+    per_exit = {e: {s: float(true[i, j]) for i, s in enumerate(trace.scene_ids)
+                    if not math.isnan(true[i, j])} for j, e in enumerate(trace.exits)}
+    return join(trace, per_exit, f"{trace.path} (evaluator {metric.upper()} scores in the trace)")
 
 
-def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False) -> tuple[Trace, np.ndarray, JoinReport]:
-    """One NAVSIM CSV per exit ({exit: path}), joined by token = scene id."""
+def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False,
+                     metric: str | None = None) -> tuple[Trace, np.ndarray, JoinReport]:
+    """One NAVSIM CSV per exit ({exit: path}), joined by token = scene id. With `metric`, the files must
+    hold it: v1.x layouts carry the PDMS, v2.x the EPDMS."""
     report = JoinReport("NAVSIM CSVs " + ", ".join(f"B{e}={p}" for e, p in sorted(files.items())))
     per_exit: dict[int, dict[str, float]] = {}
     for e, path in sorted(files.items()):
@@ -105,6 +114,15 @@ def from_navsim_csvs(trace: Trace, files: dict[int, str], strict: bool = False) 
         report.excluded_rows += parsed.excluded
         report.summary_rows += parsed.summary_rows
         report.formats[e] = parsed.format
+        report.nan_extended_comfort += parsed.nan_extended_comfort
+    if len(set(report.formats.values())) > 1:
+        listing = ", ".join(f"B{e}={files[e]} ({f})" for e, f in sorted(report.formats.items()))
+        raise CsvError(f"per-exit NAVSIM CSVs of different formats: {listing}; score every exit with one NAVSIM version")
+    if metric is not None:
+        for e, fmt in sorted(report.formats.items()):
+            held = "pdms" if fmt.startswith("v1") else "epdms"
+            if held != metric:
+                raise CsvError(f"{files[e]}: a {fmt} CSV holds the {held.upper()}, but --metric {metric} was asked")
     return join(trace, per_exit, report.source, report)
 
 
