@@ -2,7 +2,8 @@
 checkpoint (models.checkpoint) and a JSON training record beside it.
 
 --stage heads (default) is that imitation stage; --stage grpo refines the heads of --init with planner-only
-GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone. The heads
+GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone; --stage eval
+validates --init on --val (e.g. a held-out slice via --val-from) and writes only the record (--out's .json). The heads
 and grpo stages also train the ego-status MLP on the same scenes and report it in the same val table.
 
 torch is imported only inside run(), never at module level.
@@ -27,7 +28,7 @@ example:
       --out /tmp/tiny-rl.safetensors --steps 200
 """
 
-STAGES = ("heads", "grpo", "ego-mlp")
+STAGES = ("heads", "grpo", "ego-mlp", "eval")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -66,8 +67,8 @@ def _check(args) -> None:
     for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.stage == "grpo" and not args.init:
-        raise ValueError("--stage grpo needs --init CKPT (the imitation checkpoint)")
+    if args.stage in ("grpo", "eval") and not args.init:
+        raise ValueError(f"--stage {args.stage} needs --init CKPT")
     if args.val_from < 0:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
@@ -137,7 +138,7 @@ def run(args) -> int:
     baselines = {"ego_status_mlp": predict(ego_mlp, val_scenes)}
     if args.stage == "ego-mlp":
         return _run_ego_mlp(args, ego_mlp, ego_cfg, train_scenes, val_scenes, baselines, start)
-    if args.stage == "grpo":
+    if args.stage in ("grpo", "eval"):
         from models.checkpoint import CheckpointError, load_checkpoint
         try:
             model = load_checkpoint(args.init)
@@ -147,6 +148,18 @@ def run(args) -> int:
     else:
         model = random_init_model(*parse_random_init(DEFAULT_BASE))
     cache = (lambda name: str(Path(args.feature_cache) / f"{name}.safetensors")) if args.feature_cache else (lambda name: None)
+    if args.stage == "eval":
+        val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress)
+        metrics = validate(model, val_feats, val_scenes, baselines)
+        record = {"stage": "eval", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
+                  "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
+                  "ego_mlp_train_scenes": len(train_scenes), "val_metrics": metrics,
+                  "seconds": round(time.perf_counter() - start, 1)}
+        record_path = Path(args.record) if args.record else Path(args.out).with_suffix(".json")
+        record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+        print(format_metrics(metrics))
+        print(f"wrote {record_path}")
+        return 0
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress)
     if args.stage == "grpo":
