@@ -114,6 +114,21 @@ def _stored_parameters(path: Path) -> int:
     return count
 
 
+def graph_entry(root: Path, exported, tolerance: dict) -> dict:
+    """The manifest's entry for one exported graph (file, hashes, IO signature, tolerance)."""
+    entry = _file_entry(root, exported.path)
+    entry["external_data"] = [_file_entry(root, p) for p in exported.external_data]
+    entry["inputs"] = [t.to_dict() for t in exported.inputs]
+    entry["outputs"] = [t.to_dict() for t in exported.outputs]
+    entry["tolerance"] = dict(tolerance)
+    return entry
+
+
+def graph_row(spec, exported, entry: dict, seconds: float) -> GraphRow:
+    return GraphRow(spec.name, spec.kind, _stored_parameters(exported.path),
+                    entry["size"] + sum(e["size"] for e in entry["external_data"]), seconds)
+
+
 def _producer() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -178,40 +193,11 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
                                 list(spec.output_names), root / "graphs" / f"{spec.name}.onnx",
                                 dynamic_dims=spec.dynamic_dims, opset=opset, external=external,
                                 external_threshold_bytes=external_threshold_bytes)
-        entry = _file_entry(root, exported.path)
-        entry["external_data"] = [_file_entry(root, p) for p in exported.external_data]
-        entry["inputs"] = [t.to_dict() for t in exported.inputs]
-        entry["outputs"] = [t.to_dict() for t in exported.outputs]
-        entry["tolerance"] = dict(TOLERANCES[spec.kind])
-        entries[spec.name] = entry
-        summary.graphs.append(GraphRow(spec.name, spec.kind, _stored_parameters(exported.path),
-                                       entry["size"] + sum(e["size"] for e in entry["external_data"]),
-                                       time.monotonic() - t0))
+        entries[spec.name] = graph_entry(root, exported, TOLERANCES[spec.kind])
+        summary.graphs.append(graph_row(spec, exported, entries[spec.name], time.monotonic() - t0))
         done += 1
 
-    manifest = {
-        "schema_version": SCHEMA_VERSION,
-        "format": FORMAT,
-        "model": {"config": cfg.to_dict(), "source": source},
-        "exits": list(cfg.exits),
-        "video_noise": {"s_star": cfg.noise.s_star, "index_base": cfg.noise.index_base,
-                        "sampling_steps": cfg.noise.sampling_steps, "timestep": float(cfg.noise.timestep),
-                        "sigma": float(cfg.noise.sigma)},
-        "eta": {"value": float(eta), "provenance": {"source": "default"}},
-        "gamma": {"multiplicative": list(cfg.gamma.multiplicative),
-                  "weighted": [[name, float(w)] for name, w in cfg.gamma.weighted]},
-        "preprocessing": preprocessing_spec(cfg),
-        "text": {"graph": "text_encoder", "n_tokens": cfg.text.n_tokens, "tokenizer": "awam-words-v1",
-                 "caption": {"speed_bands_mps": [float(b) for b in cfg.caption_speed_bands_mps],
-                             "turn_threshold_m": float(cfg.caption_turn_threshold_m)}},
-        "graphs": entries,
-        "opset": opset,
-        "producer": _producer(),
-        "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
-        "latency_profile": None,
-    }
-    manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
-    (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    manifest = write_manifest(root, cfg, entries, source=source, eta=eta, opset=opset)
     summary.manifest_sha256 = manifest["manifest_sha256"]
 
     fixtures = root / "fixtures"
@@ -242,6 +228,37 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     _progress(progress_stream, total, total, "done", start)
     summary.seconds = time.monotonic() - start
     return summary
+
+
+def write_manifest(root: Path, cfg, entries: dict, *, source: str, eta: float, opset: int,
+                   extra_model: dict | None = None) -> dict:
+    """Assemble, sign and write manifest.json for the graph `entries` ({name: file entry}); returns it.
+
+    extra_model: more fields of the manifest's `model` object (the streaming export adds its dtype)."""
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "format": FORMAT,
+        "model": {"config": cfg.to_dict(), "source": source, **(extra_model or {})},
+        "exits": list(cfg.exits),
+        "video_noise": {"s_star": cfg.noise.s_star, "index_base": cfg.noise.index_base,
+                        "sampling_steps": cfg.noise.sampling_steps, "timestep": float(cfg.noise.timestep),
+                        "sigma": float(cfg.noise.sigma)},
+        "eta": {"value": float(eta), "provenance": {"source": "default"}},
+        "gamma": {"multiplicative": list(cfg.gamma.multiplicative),
+                  "weighted": [[name, float(w)] for name, w in cfg.gamma.weighted]},
+        "preprocessing": preprocessing_spec(cfg),
+        "text": {"graph": "text_encoder", "n_tokens": cfg.text.n_tokens, "tokenizer": "awam-words-v1",
+                 "caption": {"speed_bands_mps": [float(b) for b in cfg.caption_speed_bands_mps],
+                             "turn_threshold_m": float(cfg.caption_turn_threshold_m)}},
+        "graphs": entries,
+        "opset": opset,
+        "producer": _producer(),
+        "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
+        "latency_profile": None,
+    }
+    manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    return manifest
 
 
 def write_plan_fixture(path: Path, frame: Frame, result) -> None:

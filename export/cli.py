@@ -16,9 +16,16 @@ model source:
                                         is named on the verify side by that string:
                                         awam verify B --checkpoint random-init:tiny:N
 
+  --dit DIR --planner FILE [--adapter DIR] (--preset NAME | --model-config JSON)
+                                        a composed checkpoint as it ships (models/composed.py): the DiT in
+                                        the official shard layout, a peft LoRA adapter merged at export,
+                                        the heads + scorer file; exported streaming, one segment in memory
+                                        at a time, in --dtype fp32 or fp16
+
 example:
   awam export --config tiny --random-init --seed 0 --out B
   awam verify B --checkpoint random-init:tiny:0 && awam verify B
+  awam export --preset wan2.2-ti2v-5b --dit DIT --adapter LORA --planner planner.safetensors --dtype fp16 --out B
 """
 
 
@@ -29,6 +36,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--checkpoint", metavar="CKPT",
                         help="checkpoint .safetensors file, or random-init:PRESET:SEED")
     source.add_argument("--config", metavar="PRESET", help="model preset (with --random-init), e.g. tiny")
+    source.add_argument("--dit", metavar="DIR", help="composed checkpoint: DiT shard directory (official layout)")
+    composed = parser.add_argument_group("composed checkpoint (with --dit)")
+    composed.add_argument("--planner", metavar="FILE", help="heads + scorer .safetensors (and local encoders)")
+    composed.add_argument("--adapter", metavar="DIR", help="peft LoRA adapter directory, merged at export")
+    composed.add_argument("--preset", metavar="NAME", help="model preset of the pieces, e.g. wan2.2-ti2v-5b")
+    composed.add_argument("--model-config", metavar="JSON", help="model config file (AWAMConfig.to_json) instead "
+                                                                 "of --preset")
+    composed.add_argument("--dtype", choices=("fp32", "fp16"), default="fp32",
+                          help="weights and matmuls of the DiT blocks, text MLP and heads (default fp32)")
+    composed.add_argument("--fixture-graphs", metavar="A,B", default=None,
+                          help="write per-graph fixtures only for these graphs (default: all)")
+    for name in ("--vae", "--t5", "--tokenizer", "--text-table"):
+        composed.add_argument(name, metavar="PATH", help="Wan2.2 VAE .pth / umT5 .pth / tokenizer dir / "
+                                                         "precomputed caption table (issue 11 items 1-2)")
     parser.add_argument("--random-init", action="store_true", help="random weights (needs --config, --seed)")
     parser.add_argument("--seed", type=int, help="torch seed of --random-init")
     parser.add_argument("--out", required=True, metavar="DIR",
@@ -59,6 +80,8 @@ def _model_source(args) -> str:
 
 
 def run(args) -> int:
+    if args.dit is not None:
+        return run_composed(args)
     from export.out_dir import BundleWriteError, check_out_dir
 
     try:
@@ -92,4 +115,66 @@ def run(args) -> int:
     print(f"\nbundle {summary.out_dir}: {len(summary.graphs)} graphs, {summary.fixture_plans} end-to-end fixtures, "
           f"{bundle_size(summary.out_dir) / 2**20:.2f} MiB on disk, {summary.seconds:.0f} s; "
           f"model {source}; manifest_sha256 {summary.manifest_sha256[:16]}...")
+    return 0
+
+
+def _composed_config(args):
+    from models.config import AWAMConfig, preset
+
+    if (args.preset is None) == (args.model_config is None):
+        raise ValueError("--dit needs exactly one of --preset NAME or --model-config JSON")
+    if args.preset is not None:
+        return preset(args.preset)
+    import json
+    from pathlib import Path
+
+    try:
+        return AWAMConfig.from_dict(json.loads(Path(args.model_config).read_text(encoding="utf-8")))
+    except (OSError, json.JSONDecodeError, TypeError) as exc:
+        raise ValueError(f"{args.model_config}: not a readable model config ({exc})") from None
+
+
+def run_composed(args) -> int:
+    """`awam export --dit ...`: validate every piece against the key table, then export streaming."""
+    from export.out_dir import BundleWriteError, check_out_dir
+
+    try:
+        if args.checkpoint or args.random_init or args.seed is not None:
+            raise ValueError("--dit takes no --checkpoint/--random-init/--seed")
+        if args.planner is None:
+            raise ValueError("--dit needs --planner FILE (heads + scorer)")
+        for name in ("vae", "t5", "tokenizer", "text_table"):
+            if getattr(args, name) is not None:
+                raise ValueError(f"--{name.replace('_', '-')}: the Wan2.2 VAE / umT5 / caption-table loaders "
+                                 f"are not on this branch yet (issue 11 items 1-2)")
+        cfg = _composed_config(args)
+        fixture_graphs = None if args.fixture_graphs is None else \
+            [g for g in args.fixture_graphs.split(",") if g]
+        check_out_dir(args.out)
+    except (ValueError, BundleWriteError) as exc:
+        print(f"awam export: {exc}", file=sys.stderr)
+        return 2
+    from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES
+    from export.streaming import composed_source_string, peak_rss_bytes, write_streaming_bundle
+    from models.composed import ComposedSource
+    from models.safetensors_loader import CheckpointError
+
+    try:
+        source = ComposedSource(cfg, dit=args.dit, planner=args.planner, adapter=args.adapter)
+        pieces = {"dit": args.dit, "planner": args.planner}
+        if args.adapter is not None:
+            pieces["adapter"] = args.adapter
+        threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
+            else int(args.external_threshold_mb * 2**20)
+        summary = write_streaming_bundle(source, args.out, source_string=composed_source_string(pieces),
+                                         dtype=args.dtype, eta=args.eta, plan_fixtures=args.fixtures > 0,
+                                         fixture_graphs=fixture_graphs, external=args.external_data,
+                                         external_threshold_bytes=threshold)
+    except (CheckpointError, BundleWriteError, ValueError) as exc:
+        print(f"awam export: {exc}", file=sys.stderr)
+        return 2
+    print(summary.table())
+    print(f"\nbundle {summary.out_dir}: {len(summary.graphs)} graphs ({args.dtype}), {summary.fixture_plans} "
+          f"end-to-end fixtures, {summary.total_size / 2**20:.2f} MiB of graphs, {summary.seconds:.0f} s, "
+          f"peak RSS {peak_rss_bytes() / 2**30:.2f} GiB; manifest_sha256 {summary.manifest_sha256[:16]}...")
     return 0

@@ -71,12 +71,15 @@ class ExportedGraph:
 def export_graph(module, example_inputs: dict, output_names: list[str], path: Path, *,
                  dynamic_dims: dict[str, dict[int, str]] | None = None, opset: int = DEFAULT_OPSET,
                  external: str = "auto",
-                 external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES) -> ExportedGraph:
+                 external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
+                 reference_outputs=None) -> ExportedGraph:
     """Export `module(*example_inputs.values())` to `path` and check the result.
 
     example_inputs: ordered {graph input name: torch.Tensor}; the module's forward takes them
     positionally in this order and returns a tensor or a tuple in `output_names` order.
     dynamic_dims: {input name: {axis: symbol}} for dims that stay symbolic (e.g. the candidate count N).
+    reference_outputs: the module's outputs on these inputs when the caller has them (a tensor or a tuple;
+    saves one forward of a large graph), else computed here.
     """
     import torch
 
@@ -90,8 +93,10 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
             stale.unlink()
     module = module.eval()
     args = tuple(example_inputs.values())
-    with torch.no_grad():
-        reference = module(*args)
+    reference = reference_outputs
+    if reference is None:
+        with torch.no_grad():
+            reference = module(*args)
     reference = reference if isinstance(reference, tuple) else (reference,)
     axes = {name: dict(dims) for name, dims in (dynamic_dims or {}).items()}
     with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.stem}.") as scratch:

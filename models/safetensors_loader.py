@@ -175,3 +175,106 @@ def load_into(module: nn.Module, state_dict: dict[str, torch.Tensor], source: st
     check_state_dict(module, state_dict, source)
     module.load_state_dict(state_dict, strict=True, assign=assign)
     return module
+
+
+class ShardedReader:
+    """Memory-mapped, lazy view of a checkpoint directory (index + shards, or one single file).
+
+    Opening validates what `load_sharded_state_dict` validates except the tensor bytes: the index schema,
+    the shard paths, that every shard holds exactly the keys the index assigns to it, the dtypes, and
+    metadata.total_size against the shard headers. No tensor is read until `get(key)`, which reads that
+    one tensor from its memory-mapped shard. Use as a context manager (closes the shard handles).
+    """
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        if not self.directory.is_dir():
+            raise CheckpointError(f"{self.directory}: not a directory")
+        self._handles: dict[Path, object] = {}
+        self._where: dict[str, Path] = {}
+        index_path = self.directory / INDEX_NAME
+        if index_path.is_file():
+            weight_map, total_size = read_index(self.directory)
+            by_shard: dict[str, set[str]] = {}
+            for key, shard in weight_map.items():
+                by_shard.setdefault(shard, set()).add(key)
+            paths = {shard: _shard_path(self.directory, shard, index_path) for shard in by_shard}
+            if len(set(paths.values())) != len(paths):
+                raise CheckpointError(f"{index_path}: two shard names refer to the same file")
+            for shard in sorted(by_shard):
+                self._open(paths[shard], by_shard[shard])
+            self.index_path = index_path
+        else:
+            single = self.directory / SINGLE_NAME
+            if not single.is_file():
+                raise CheckpointError(f"{self.directory}: neither {INDEX_NAME} nor {SINGLE_NAME} found")
+            if not single.resolve().is_relative_to(self.directory.resolve()):
+                raise CheckpointError(f"{single}: resolves outside {self.directory}")
+            self._open(single, None)
+            total_size, self.index_path = None, single
+        if total_size is not None:
+            actual = sum(self.nbytes(k) for k in self._where)
+            if actual != total_size:
+                raise CheckpointError(f"{index_path}: metadata.total_size {total_size} != {actual} bytes of tensors")
+
+    def _open(self, path: Path, expected: set[str] | None) -> None:
+        try:
+            handle = safe_open(str(path), framework="pt")
+            keys = set(handle.keys())
+        except Exception as error:  # safetensors raises its own error types for corrupt headers
+            raise CheckpointError(f"{path}: not a readable safetensors file ({error})") from None
+        if expected is not None:
+            missing, extra = sorted(expected - keys), sorted(keys - expected)
+            if missing:
+                raise CheckpointError(f"{path}: lacks {len(missing)} key(s) the index assigns to it, e.g. {missing[:5]}")
+            if extra:
+                raise CheckpointError(f"{path}: holds {len(extra)} key(s) the index does not assign to it, "
+                                      f"e.g. {extra[:5]}")
+        self._handles[path] = handle
+        for key in keys:
+            dtype = _SAFETENSORS_DTYPES.get(handle.get_slice(key).get_dtype())
+            if dtype not in ALLOWED_DTYPES:
+                raise CheckpointError(f"{path}: tensor '{key}' has dtype {handle.get_slice(key).get_dtype()}, "
+                                      f"expected one of {[str(d) for d in ALLOWED_DTYPES]}")
+            self._where[key] = path
+
+    def __enter__(self) -> "ShardedReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._handles.clear()
+
+    def keys(self) -> list[str]:
+        return list(self._where)
+
+    def file_of(self, key: str) -> Path:
+        return self._where[key]
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return tuple(int(n) for n in self._handles[self._where[key]].get_slice(key).get_shape())
+
+    def dtype(self, key: str) -> torch.dtype:
+        return _SAFETENSORS_DTYPES[self._handles[self._where[key]].get_slice(key).get_dtype()]
+
+    def nbytes(self, key: str) -> int:
+        count = 1
+        for n in self.shape(key):
+            count *= n
+        return count * torch.empty((), dtype=self.dtype(key)).element_size()
+
+    def get(self, key: str) -> torch.Tensor:
+        """One tensor, read from its memory-mapped shard (a CPU tensor of the stored dtype)."""
+        try:
+            return self._handles[self._where[key]].get_tensor(key)
+        except KeyError:
+            raise
+        except Exception as error:
+            raise CheckpointError(f"{self._where[key]}: cannot read tensor '{key}' ({error})") from None
+
+
+_SAFETENSORS_DTYPES = {"F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16, "F64": torch.float64,
+                       "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8,
+                       "U8": torch.uint8, "BOOL": torch.bool}

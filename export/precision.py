@@ -1,0 +1,88 @@
+"""`--dtype fp16`: fp16 weights and matmuls, everything else in fp32, as the official autocast run keeps it.
+
+The official Wan2.2 run casts the DiT to bf16 under CUDA autocast and keeps in float32, explicitly
+(`wan/modules/model.py`: `torch.amp.autocast(dtype=torch.float32)` around the modulation, the gates and
+the residual adds; `WanLayerNorm`/`WanRMSNorm` compute on `x.float()`), the residual stream, the norms,
+the time embedding and modulation; flash attention keeps its softmax in fp32. We do the same with fp16
+(bf16 is not an ONNX CPU/TensorRT-friendly type on every target) by swapping two module classes in place
+(the state-dict keys do not change):
+- every targeted `nn.Linear` becomes `HalfLinear`: weight and bias stored fp16, input cast to fp16, the
+  product (and bias add) in fp16, the output cast back to fp32;
+- every DiT `Attention` becomes `HalfAttention`: q, k, v in fp16 after the fp32 RMSNorm and RoPE, q k^T in
+  fp16 (q pre-scaled by 1/sqrt(d), so the scores stay far below the fp16 range), softmax in fp32, the
+  attention-weighted sum of v in fp16, output to fp32.
+What stays fp32: norms (LayerNorm, RMSNorm: the head's RMSNorm therefore runs in fp32, which is what the
+official ReCogDrive head does by upcasting, and what our fp32 export does too), modulation and gates,
+residual adds, the time embedding/projection (so e0 is fp32), RoPE tables, the patch embedding, the image
+encoder and the scorer (convolutions and the small DINOv2 ViT are not converted).
+Graph IO stays fp32, so an fp16 bundle has the same IO contract as an fp32 one.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from models.backbone import Attention as WanAttention
+
+DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
+
+TOLERANCES_FP16 = {
+    "text_encoder": {"atol": 1e-4, "rtol": 1e-4},
+    "image_encoder": {"atol": 1e-4, "rtol": 1e-4},
+    "prologue": {"atol": 2e-3, "rtol": 2e-3},
+    "segment": {"atol": 5e-2, "rtol": 2e-2},
+    "head": {"atol": 5e-2, "rtol": 1e-2},
+    "scorer_image": {"atol": 1e-4, "rtol": 1e-4},
+    "scorer_traj": {"atol": 1e-5, "rtol": 1e-4},
+}
+"""Per graph kind, onnxruntime fp16 graph vs the PyTorch fp16 module (same arithmetic, different rounding
+order: onnxruntime's CPU provider runs most fp16 ops as fp32 kernels between inserted Casts, PyTorch's
+fp16 GEMM rounds differently). Graphs left in fp32 keep the fp32 tolerances. Measured on the 2-block
+real-width config (tests/test_composed_export.py) and the 352x640 real-width run (notes)."""
+
+END_TO_END_TOLERANCES_FP16 = {"trajectory_m": 0.05, "q_points": 0.5}
+
+
+class HalfLinear(nn.Linear):
+    """nn.Linear with fp16 weight/bias: fp16 product, fp32 in and out."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x.to(self.weight.dtype), self.weight, self.bias).float()
+
+
+class HalfAttention(WanAttention):
+    """The DiT attention with an fp16 core and an fp32 softmax (see the module docstring)."""
+
+    def forward(self, x, context, cos=None, sin=None):
+        from models.rope import apply_rope
+
+        heads = (self.num_heads, -1)
+        q = self.norm_q(self.q(x)).unflatten(-1, heads)
+        k = self.norm_k(self.k(context)).unflatten(-1, heads)
+        v = self.v(context).unflatten(-1, heads)
+        if cos is not None:
+            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        half = self.q.weight.dtype
+        scale = q.shape[-1] ** -0.5
+        q, k, v = ((q * scale).to(half).transpose(1, 2), k.to(half).transpose(1, 2), v.to(half).transpose(1, 2))
+        weights = torch.softmax((q @ k.transpose(-1, -2)).float(), dim=-1).to(half)
+        out = (weights @ v).float()
+        return self.o(out.transpose(1, 2).flatten(2))
+
+
+def to_half(module: nn.Module) -> nn.Module:
+    """Convert `module` in place (meta or real): its Linears to HalfLinear (fp16 params), its DiT
+    attentions to HalfAttention. Other parameters keep their dtype."""
+    for sub in module.modules():
+        if type(sub) is nn.Linear:
+            sub.__class__ = HalfLinear
+            sub.half()
+        elif type(sub) is WanAttention:
+            sub.__class__ = HalfAttention
+    return module
+
+
+def half_targets(model) -> list[nn.Module]:
+    """The parts of an AdaptiveWAM that --dtype fp16 converts: DiT blocks, the text MLP, the heads."""
+    return [*model.backbone.blocks, model.backbone.text_embedding, *model.heads]
