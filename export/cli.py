@@ -174,6 +174,8 @@ def run_composed(args) -> int:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
     print(summary.table())
+    print("peak RSS after each graph (GiB): " + ", ".join(f"{name} {rss / 2**30:.2f}"
+                                                          for name, rss in summary.peak_rss.items()))
     print(f"\nbundle {summary.out_dir}: {len(summary.graphs)} graphs ({args.dtype}), {summary.fixture_plans} "
           f"end-to-end fixtures, {summary.total_size / 2**20:.2f} MiB of graphs, {summary.seconds:.0f} s, "
           f"peak RSS {peak_rss_bytes() / 2**30:.2f} GiB; manifest_sha256 {summary.manifest_sha256[:16]}...")
