@@ -66,6 +66,8 @@ class ExportedGraph:
     outputs: tuple[TensorSignature, ...]
     parameters: int
     opset: int
+    traced_outputs: tuple | None = dataclasses.field(default=None, compare=False, repr=False)
+    """The module's outputs from the tracing run (reference_outputs="trace" only)."""
 
 
 def export_graph(module, example_inputs: dict, output_names: list[str], path: Path, *,
@@ -79,7 +81,8 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
     positionally in this order and returns a tensor or a tuple in `output_names` order.
     dynamic_dims: {input name: {axis: symbol}} for dims that stay symbolic (e.g. the candidate count N).
     reference_outputs: the module's outputs on these inputs when the caller has them (a tensor or a tuple;
-    saves one forward of a large graph), else computed here.
+    saves one forward of a large graph), "trace" to take them from the exporter's own tracing run (a
+    forward hook; returned as `ExportedGraph.traced_outputs`), else None: one forward here first.
     """
     import torch
 
@@ -94,10 +97,11 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
     module = module.eval()
     args = tuple(example_inputs.values())
     reference = reference_outputs
+    captured = []
+    hook = module.register_forward_hook(lambda _m, _a, out: captured.append(out)) if reference == "trace" else None
     if reference is None:
         with torch.no_grad():
             reference = module(*args)
-    reference = reference if isinstance(reference, tuple) else (reference,)
     axes = {name: dict(dims) for name, dims in (dynamic_dims or {}).items()}
     with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.stem}.") as scratch:
         raw_path = Path(scratch) / path.name
@@ -106,7 +110,13 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
             torch.onnx.export(module, args, str(raw_path), dynamo=False, opset_version=opset,
                               input_names=list(example_inputs), output_names=list(output_names),
                               dynamic_axes=axes or None, do_constant_folding=True)
+        if hook is not None:
+            hook.remove()
+            if len(captured) != 1:
+                raise ExportCheckError(f"{path.name}: the tracer ran the module {len(captured)} times, expected once")
+            reference = captured[0]
         proto = onnx.load(str(raw_path))  # resolves external data written beside the scratch file
+    reference = reference if isinstance(reference, tuple) else (reference,)
     _name_constant_outputs(proto, list(output_names))
     _restore_unused_inputs(proto, example_inputs, axes)
     _set_output_shapes(proto, dict(zip(output_names, reference)), axes)
@@ -129,7 +139,8 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
                                f"{[t.name for t in outputs]} differ from the requested "
                                f"{list(example_inputs)} -> {list(output_names)}")
     return ExportedGraph(name=path.stem, path=path, external_data=(data_path,) if use_external else (),
-                         inputs=inputs, outputs=outputs, parameters=parameters, opset=opset)
+                         inputs=inputs, outputs=outputs, parameters=parameters, opset=opset,
+                         traced_outputs=reference if reference_outputs == "trace" else None)
 
 
 def _name_constant_outputs(proto, output_names: list[str]) -> None:

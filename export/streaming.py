@@ -135,12 +135,11 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
         _progress(progress_stream, len(entries), total, f"graph {spec.name}", start)
         t0 = time.monotonic()
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in inputs.items()}
-        with torch.no_grad():
-            out = spec.module(*(tensors[n] for n in spec.input_names))
-        out_tuple = out if isinstance(out, tuple) else (out,)
+        # the tracer's own run is the PyTorch reference: one forward per graph, not two
         exported = export_graph(spec.module, tensors, list(spec.output_names), root / "graphs" / f"{spec.name}.onnx",
                                 dynamic_dims=spec.dynamic_dims, opset=opset, external=external,
-                                external_threshold_bytes=external_threshold_bytes, reference_outputs=out)
+                                external_threshold_bytes=external_threshold_bytes, reference_outputs="trace")
+        out_tuple = exported.traced_outputs
         entries[spec.name] = graph_entry(root, exported, tolerances[spec.kind])
         summary.graphs.append(graph_row(spec, exported, entries[spec.name], time.monotonic() - t0))
         summary.peak_rss[spec.name] = peak_rss_bytes()

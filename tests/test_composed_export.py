@@ -196,3 +196,35 @@ def test_streaming_export_of_real_width_two_blocks_matches_pytorch(tmp_path):
     merged = (base + source.adapter.delta("blocks.1.cross_attn.v")).numpy()
     assert any(np.allclose(w.T, merged, atol=1e-6) or np.allclose(w, merged, atol=1e-6) for w in weights)
     assert not any(np.allclose(w.T, base.numpy(), atol=1e-6) for w in weights)
+
+
+def test_fp16_export_keeps_softmax_norms_and_io_in_fp32_and_replays_its_fixtures(tmp_path):
+    """--dtype fp16: the DiT Linears are fp16 initializers, every Softmax and LayerNormalization/ReduceMean
+    works on fp32 values, graph IO stays fp32, and the runtime replays the fp16 PyTorch fixtures within
+    the fp16 tolerances (tiny widths, 2 blocks)."""
+    import onnx
+
+    from export.precision import TOLERANCES_FP16
+    from export.streaming import write_streaming_bundle
+    from runtime.fixtures_check import check_bundle_fixtures
+
+    cfg = two_block_tiny()
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, num_layers=1))
+    paths = write_random_composed(cfg, 0, tmp_path / "ck", lora_rank=4)
+    write_streaming_bundle(ComposedSource(cfg, **paths), tmp_path / "B", source_string="test", dtype="fp16",
+                           progress_stream=None)
+    manifest = json.loads((tmp_path / "B" / "manifest.json").read_text())
+    assert manifest["model"]["dtype"] == "fp16"
+    assert manifest["graphs"]["segment_0_1"]["tolerance"] == TOLERANCES_FP16["segment"]
+    assert all(t["dtype"] in ("float32", "int64") for g in manifest["graphs"].values()
+               for t in g["inputs"] + g["outputs"])
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(tmp_path / "B" / "graphs" / "segment_0_1.onnx")))
+    types = {v.name: v.type.tensor_type.elem_type for v in [*model.graph.value_info, *model.graph.input]}
+    types.update({t.name: t.data_type for t in model.graph.initializer})
+    big = [t for t in model.graph.initializer if len(t.dims) == 2 and min(t.dims) >= cfg.backbone.dim]
+    assert big and all(t.data_type == onnx.TensorProto.FLOAT16 for t in big)
+    for node in model.graph.node:
+        if node.op_type in ("Softmax", "ReduceMean", "LayerNormalization", "Pow", "Sqrt"):
+            assert types.get(node.input[0]) == onnx.TensorProto.FLOAT, (node.op_type, node.name)
+    report = check_bundle_fixtures(str(tmp_path / "B"))
+    assert report["ok"], report
