@@ -16,7 +16,8 @@ model source:
                                         is named on the verify side by that string:
                                         awam verify B --checkpoint random-init:tiny:N
 
-  --dit DIR --planner FILE [--adapter DIR] (--preset NAME | --model-config JSON)
+  --dit DIR --planner FILE [--adapter DIR] [--vae FILE] [--text-table FILE | --t5 FILE --tokenizer DIR]
+      (--preset NAME | --model-config JSON)
                                         a composed checkpoint as it ships (models/composed.py): the DiT in
                                         the official shard layout, a peft LoRA adapter merged at export,
                                         the heads + scorer file; exported streaming, one segment in memory
@@ -25,7 +26,8 @@ model source:
 example:
   awam export --config tiny --random-init --seed 0 --out B
   awam verify B --checkpoint random-init:tiny:0 && awam verify B
-  awam export --preset wan2.2-ti2v-5b --dit DIT --adapter LORA --planner planner.safetensors --dtype fp16 --out B
+  awam export --preset wan2.2-ti2v-5b --dit DIT --adapter LORA --planner planner.safetensors \
+      --vae Wan2.2_VAE.pth --t5 models_t5_umt5-xxl-enc-bf16.pth --tokenizer umt5-xxl --dtype fp16 --out B
 """
 
 
@@ -47,9 +49,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                           help="weights and matmuls of the DiT blocks, text MLP and heads (default fp32)")
     composed.add_argument("--fixture-graphs", metavar="A,B", default=None,
                           help="write per-graph fixtures only for these graphs (default: all)")
-    for name in ("--vae", "--t5", "--tokenizer", "--text-table"):
-        composed.add_argument(name, metavar="PATH", help="Wan2.2 VAE .pth / umT5 .pth / tokenizer dir / "
-                                                         "precomputed caption table (issue 11 items 1-2)")
+    composed.add_argument("--vae", metavar="FILE", help="Wan2.2_VAE.pth (presets with the wan2.2-vae encoder)")
+    composed.add_argument("--t5", metavar="FILE", help="models_t5_umt5-xxl-enc-bf16.pth: encode the caption table "
+                                                       "at export (with --tokenizer; or give --text-table)")
+    composed.add_argument("--tokenizer", metavar="DIR", help="local google/umt5-xxl tokenizer directory")
     parser.add_argument("--random-init", action="store_true", help="random weights (needs --config, --seed)")
     parser.add_argument("--seed", type=int, help="torch seed of --random-init")
     parser.add_argument("--out", required=True, metavar="DIR",
@@ -59,6 +62,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="default Q threshold in points, provenance 'default' (default: 90)")
     parser.add_argument("--fixtures", type=int, default=2, metavar="K",
                         help="seeded frames for end-to-end fixtures, every mode each (default: 2)")
+    parser.add_argument("--text-table", metavar="FILE.npz",
+                        help="precomputed caption -> text-context table (awam text-table); required for a "
+                             "preset whose text encoder is external (umT5-XXL), else the model's own encoder "
+                             "encodes every caption")
     parser.add_argument("--external-data", choices=("auto", "always", "never"), default="auto",
                         help="ONNX external data: above --external-threshold-mb (auto), for every graph, "
                              "or never (default: auto)")
@@ -106,8 +113,12 @@ def run(args) -> int:
     threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
         else int(args.external_threshold_mb * 2**20)
     try:
+        from export.text_table import load_table_file
+
+        table = load_table_file(args.text_table) if args.text_table else None
         summary = write_bundle(model, args.out, source=source, eta=args.eta, fixture_frames=args.fixtures,
-                               external=args.external_data, external_threshold_bytes=threshold)
+                               external=args.external_data, external_threshold_bytes=threshold,
+                               text_table=table)
     except (BundleWriteError, ValueError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
@@ -143,10 +154,10 @@ def run_composed(args) -> int:
             raise ValueError("--dit takes no --checkpoint/--random-init/--seed")
         if args.planner is None:
             raise ValueError("--dit needs --planner FILE (heads + scorer)")
-        for name in ("vae", "t5", "tokenizer", "text_table"):
-            if getattr(args, name) is not None:
-                raise ValueError(f"--{name.replace('_', '-')}: the Wan2.2 VAE / umT5 / caption-table loaders "
-                                 f"are not on this branch yet (issue 11 items 1-2)")
+        if (args.t5 is None) != (args.tokenizer is None):
+            raise ValueError("--t5 and --tokenizer go together")
+        if args.t5 is not None and args.text_table is not None:
+            raise ValueError("give --text-table or --t5/--tokenizer, not both")
         cfg = _composed_config(args)
         fixture_graphs = None if args.fixture_graphs is None else \
             [g for g in args.fixture_graphs.split(",") if g]
@@ -159,18 +170,27 @@ def run_composed(args) -> int:
     from models.composed import ComposedSource
     from models.safetensors_loader import CheckpointError
 
+    from export.text_table import load_table_file
+
     try:
-        source = ComposedSource(cfg, dit=args.dit, planner=args.planner, adapter=args.adapter)
+        source = ComposedSource(cfg, dit=args.dit, planner=args.planner, adapter=args.adapter, vae=args.vae)
+        table = load_table_file(args.text_table) if args.text_table else None
+        if args.t5 is not None:
+            from export.umt5_table import umt5_caption_table
+            from models.umt5 import UMT5Tokenizer, load_official_t5
+
+            table = umt5_caption_table(cfg, load_official_t5(args.t5), UMT5Tokenizer(args.tokenizer))
         pieces = {"dit": args.dit, "planner": args.planner}
-        if args.adapter is not None:
-            pieces["adapter"] = args.adapter
+        for name in ("adapter", "vae", "text_table", "t5"):
+            if getattr(args, name) is not None:
+                pieces[name] = getattr(args, name)
         threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
             else int(args.external_threshold_mb * 2**20)
         summary = write_streaming_bundle(source, args.out, source_string=composed_source_string(pieces),
-                                         dtype=args.dtype, eta=args.eta, plan_fixtures=args.fixtures > 0,
+                                         dtype=args.dtype, text_table=table, eta=args.eta, plan_fixtures=args.fixtures > 0,
                                          fixture_graphs=fixture_graphs, external=args.external_data,
                                          external_threshold_bytes=threshold)
-    except (CheckpointError, BundleWriteError, ValueError) as exc:
+    except (CheckpointError, BundleWriteError, ValueError, OSError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
     print(summary.table())

@@ -14,7 +14,7 @@ the time embedding and modulation; flash attention keeps its softmax in fp32. We
 What stays fp32: norms (LayerNorm, RMSNorm: the head's RMSNorm therefore runs in fp32, which is what the
 official ReCogDrive head does by upcasting, and what our fp32 export does too), modulation and gates,
 residual adds, the time embedding/projection (so e0 is fp32), RoPE tables, the patch embedding, the image
-encoder and the scorer (convolutions and the small DINOv2 ViT are not converted).
+encoder (the Wan2.2 VAE runs fp32 in the official code too) and the scorer (the small DINOv2 ViT).
 Graph IO stays fp32, so an fp16 bundle has the same IO contract as an fp32 one.
 """
 from __future__ import annotations
@@ -28,7 +28,6 @@ from models.backbone import Attention as WanAttention
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
 
 TOLERANCES_FP16 = {
-    "text_encoder": {"atol": 1e-4, "rtol": 1e-4},
     "image_encoder": {"atol": 1e-4, "rtol": 1e-4},
     "prologue": {"atol": 2e-3, "rtol": 2e-3},
     "segment": {"atol": 5e-2, "rtol": 2e-2},

@@ -28,13 +28,14 @@ import numpy as np
 import torch
 
 from export.bundle_writer import (END_TO_END_TOLERANCES, FIXTURE_SEED_BASE, FIXTURES_FORMAT, TOLERANCES,
-                                  BundleSummary, graph_entry, graph_row, prepare_out_dir, write_manifest,
-                                  write_plan_fixture, _progress)
+                                  BundleSummary, caption_spec, graph_entry, graph_row, prepare_out_dir,
+                                  write_manifest, write_plan_fixture, _progress)
 from export.graphs import (GraphSpec, HeadGraph, ImageEncoderGraph, PrologueGraph, ScorerImageGraph, ScorerTrajGraph,
-                           SegmentGraph, TextEncoderGraph, head_name, segment_name)
+                           SegmentGraph, head_name, segment_name)
 from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES, DEFAULT_OPSET, export_graph, file_sha256
 from export.precision import DTYPES, END_TO_END_TOLERANCES_FP16, TOLERANCES_FP16, to_half
-from export.reference import frame_inputs, random_frame
+from export.reference import frame_inputs, random_frame, text_context
+from export.text_table import CaptionTable, check_table, model_caption_table, write_table
 from models.awam import AdaptiveWAM, build_component
 from models.composed import ComposedSource, meta_model
 
@@ -55,11 +56,16 @@ def streaming_model(source: ComposedSource, dtype: str = "fp32") -> AdaptiveWAM:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     cfg = source.cfg
     model = meta_model(cfg)
-    for name in ("image_encoder", "text_encoder", "heads", "scorer"):
-        if getattr(model, name) is not None:
-            setattr(model, name, build_component(cfg, name))  # real buffers (schedules, tables)
     if model.image_encoder is None:
         raise ValueError(f"preset '{cfg.name}': {model.image_encoder_missing}")
+    missing = [name for name in source.external if name != "text_encoder"]
+    if missing:
+        raise ValueError(f"no piece of the composed checkpoint holds {missing} (the Wan2.2 VAE needs --vae FILE)")
+    for name in ("image_encoder", "text_encoder", "heads", "scorer"):
+        # components with buffers (diffusion schedules, tables) are built for real; the rest (the VAE) stay
+        # on the meta device and are filled by assignment
+        if getattr(model, name) is not None and any(True for _ in getattr(model, name).buffers()):
+            setattr(model, name, build_component(cfg, name))
     if dtype == "fp16":
         to_half(model.backbone.text_embedding)
         for head in model.heads:
@@ -106,11 +112,14 @@ def _np(outputs: dict) -> dict:
 
 
 def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: str, dtype: str = "fp32",
+                           text_table: CaptionTable | None = None,
                            eta: float = 90.0, plan_fixtures: bool = True, fixture_graphs=None,
                            external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
                            opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
     """Export the composed model to a bundle at `out_dir`, one segment in memory at a time.
 
+    text_table: the caption -> text-context table (export.text_table); required when the text encoder is
+    external (umT5-XXL), else encoded here by the model's own (local) text encoder.
     fixture_graphs: names of the graphs whose per-graph fixtures are written (None: all).
     plan_fixtures: write the trace/full end-to-end fixtures of frame 0.
     """
@@ -122,13 +131,14 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
     prepare_out_dir(out_dir)
     root = out_dir.resolve()
     model = streaming_model(source, dtype)
+    text_table = check_table(model_caption_table(model) if text_table is None else text_table, cfg, "text table")
     tolerances = TOLERANCES_FP16 if dtype == "fp16" else TOLERANCES
     frame = random_frame(cfg, FIXTURE_SEED_BASE)
     x = frame_inputs(cfg, frame)
     summary = BundleSummary(out_dir=root)
     summary.peak_rss = {}
     entries, cases = {}, {}
-    total = 3 + (model.text_encoder is not None) + 2 * len(cfg.exits) + 1
+    total = 3 + 2 * len(cfg.exits) + 1
     known = set()
 
     def export(spec: GraphSpec, inputs: dict) -> dict:
@@ -148,16 +158,12 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
         known.add(spec.name)
         return outputs
 
-    if model.text_encoder is not None:
-        text_context = export(GraphSpec("text_encoder", "text_encoder", TextEncoderGraph(model)),
-                              {"token_ids": x["token_ids"]})["text_context"]
-    else:
-        raise ValueError(f"preset '{cfg.name}': text kind '{cfg.text.kind}' needs the caption table "
-                         f"(issue 11 item 2), not built on this branch yet")
     latent = export(GraphSpec("image_encoder", "image_encoder", ImageEncoderGraph(model)),
                     {"image": x["backbone_image"]})["latent"]
+    model.image_encoder.to_empty(device="meta")  # the VAE (0.7 B values with its decoder) is not needed again
     prologue = export(GraphSpec("prologue", "prologue", PrologueGraph(model)),
-                      {"latent": latent, "video_noise": x["video_noise"], "text_context": text_context})
+                      {"latent": latent, "video_noise": x["video_noise"],
+                       "text_context": text_context(text_table, x["caption"], cfg.text.n_tokens)})
     feature = export(GraphSpec("scorer_image", "scorer_image", ScorerImageGraph(model)),
                      {"image": x["scorer_image"]})["image_feature"]
     hidden, previous, trajectories = prologue["hidden"], 0, []
@@ -177,7 +183,9 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
                         {"image_feature": feature, "trajectories": np.stack(trajectories)})["components"]
 
     extra = {"dtype": dtype, "export": "streaming"}
-    manifest = write_manifest(root, cfg, entries, source=source_string, eta=eta, opset=opset, extra_model=extra)
+    text = write_table(root, text_table, cfg.text.n_tokens, caption_spec(cfg))
+    manifest = write_manifest(root, cfg, entries, source=source_string, eta=eta, opset=opset, text=text,
+                              extra_model=extra)
     summary.manifest_sha256 = manifest["manifest_sha256"]
 
     fixtures = root / "fixtures"

@@ -6,6 +6,9 @@ Pieces (docs/contracts.md, "Composed checkpoints"):
   official key names (no prefix), any of fp32 / fp16 / bf16 (the release ships bf16);
 - `adapter` (optional): a peft LoRA adapter over the DiT (models/lora.py), merged into the weights as they
   are read;
+- `vae` (presets whose image encoder is the Wan2.2 VAE): the official `Wan2.2_VAE.pth`, a plain state
+  dict read with `torch.load(weights_only=True, mmap=True)` (never a full unpickle), keys as in
+  `tests/data/wan22_vae_full_state_dict.tsv` (models/wan_vae.py);
 - `planner`: one .safetensors file with the exit heads (`heads.N.*`, N = exit index in cfg.exits) and the
   scorer (`scorer.*`); for presets whose image or text encoder is a local stand-in (kind `tiny-conv`,
   `tiny-transformer`) also their `image_encoder.*` / `text_encoder.*` tensors.
@@ -29,6 +32,7 @@ from models.lora import LoraAdapter, linear_shapes
 from models.safetensors_loader import CheckpointError, ShardedReader
 
 BACKBONE_PREFIX = "backbone."
+VAE_PREFIX = "image_encoder."
 FLOAT_DTYPES = ("F32", "F16", "BF16")
 LOCAL_IMAGE_ENCODERS = ("tiny-conv",)
 LOCAL_TEXT_ENCODERS = ("tiny-transformer",)
@@ -63,7 +67,7 @@ def _first_difference(path, expected: dict[str, tuple[int, ...]], keys) -> None:
 class ComposedSource:
     """The validated pieces of one model; `tensor(key, dtype)` reads one state-dict tensor on demand."""
 
-    def __init__(self, cfg: AWAMConfig, *, dit, planner, adapter=None):
+    def __init__(self, cfg: AWAMConfig, *, dit, planner, adapter=None, vae=None):
         self.cfg = cfg
         meta = meta_model(cfg)
         expected = {k: tuple(v.shape) for k, v in meta.state_dict().items()}
@@ -96,19 +100,42 @@ class ComposedSource:
                 raise CheckpointError(f"{self.planner_path}: tensor '{key}' has dtype {piece.get_dtype()}, "
                                       f"expected one of {list(FLOAT_DTYPES)}")
 
+        self.vae_path, self._vae = None, {}
+        vae_expected = {k[len(VAE_PREFIX):]: s for k, s in expected.items() if k.startswith(VAE_PREFIX)} \
+            if cfg.image_encoder.kind not in LOCAL_IMAGE_ENCODERS else {}
+        if vae is not None and not vae_expected:
+            raise CheckpointError(f"{vae}: the config's image encoder '{cfg.image_encoder.kind}' takes no VAE file")
+        if vae is not None:
+            self.vae_path = Path(vae)
+            try:
+                state = torch.load(str(self.vae_path), map_location="cpu", weights_only=True, mmap=True)
+            except Exception as error:  # unreadable zip, or an object weights_only refuses to build
+                raise CheckpointError(f"{self.vae_path}: not a weights-only torch state dict ({error})") from None
+            if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+                raise CheckpointError(f"{self.vae_path}: expected a flat state dict of tensors")
+            _first_difference(self.vae_path, vae_expected, state)
+            for key, shape in vae_expected.items():
+                if tuple(state[key].shape) != shape:
+                    raise CheckpointError(f"{self.vae_path}: tensor '{key}' has shape {list(state[key].shape)}, "
+                                          f"expected {list(shape)}")
+                if state[key].dtype not in (torch.float32, torch.float16, torch.bfloat16):
+                    raise CheckpointError(f"{self.vae_path}: tensor '{key}' has dtype {state[key].dtype}")
+            self._vae = state
+
         self.adapter = None
         self.lora_modules: set[str] = set()
         if adapter is not None:
             self.adapter = LoraAdapter(adapter)
             self.lora_modules = self.adapter.check(linear_shapes(meta.backbone))
 
-        covered = set(planner_expected) | {BACKBONE_PREFIX + k for k in dit_expected}
+        covered = set(planner_expected) | {BACKBONE_PREFIX + k for k in dit_expected} | \
+            {VAE_PREFIX + k for k in vae_expected if self._vae}
         self.external = sorted({k.split(".")[0] for k in set(expected) - covered})
-        """Top-level components no piece provides (the real preset's VAE until its loader lands)."""
+        """Top-level components no piece provides (e.g. the VAE when --vae is not given)."""
 
     def close(self) -> None:
         self.dit.close()
-        self._planner = None
+        self._planner, self._vae = None, {}
 
     def tensor(self, key: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """One AdaptiveWAM state-dict tensor (LoRA merged in fp32 where targeted), cast to `dtype`."""
@@ -119,6 +146,8 @@ class ComposedSource:
             if module_path in self.lora_modules:
                 return self.adapter.merge(module_path, value, dtype)
             return value.to(dtype)
+        if key.startswith(VAE_PREFIX) and self._vae:
+            return self._vae[key[len(VAE_PREFIX):]].to(dtype)
         if key in self.expected and key.startswith(planner_prefixes(self.cfg)):
             return self._planner.get_tensor(key).to(dtype)
         raise CheckpointError(f"no piece of this composed checkpoint holds '{key}'")

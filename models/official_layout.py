@@ -5,6 +5,10 @@
     out/adapter/adapter_config.json + adapter_model.safetensors        (peft LoRA layout, q/k/v/o of every
                                                                         self- and cross-attention)
     out/planner.safetensors                                            (heads.*, scorer.*, local encoders)
+    out/Wan2.2_VAE.pth                                                 (Wan2.2 VAE presets: the official
+                                                                        state dict, torch.save, fp32)
+    out/text_table.npz                                                 (umT5 presets: a precomputed caption
+                                                                        table, export.text_table format)
 The DiT is drawn one block at a time with `WanModel.init_weights`' rules (Xavier-uniform Linears, zero
 biases, modulation N(0, 1/dim)); the LoRA A ~ U(+-1/sqrt(in)) and B ~ N(0, 0.02^2) (non-zero, so a merge is
 visible; peft itself starts B at zero). For tests and for the real-size run on random weights.
@@ -131,11 +135,57 @@ def write_planner_file(cfg: AWAMConfig, seed: int, path) -> Path:
     return path
 
 
+def write_vae_pth(cfg: AWAMConfig, seed: int, path) -> Path:
+    """A seeded random Wan2.2 VAE state dict (official keys) saved with torch.save, as Wan2.2_VAE.pth is:
+    conv weights U(+-1/sqrt(fan_in)) (PyTorch's default bound), biases zero, RMS gammas one."""
+    from models.wan_vae import Wan22VAE
+
+    gen = torch.Generator().manual_seed(seed * 1000 + 333)
+    with torch.device("meta"):
+        vae = Wan22VAE(cfg.image_encoder)
+    state = {}
+    for key, value in vae.state_dict().items():
+        if key.endswith(".weight") and value.dim() > 1:
+            bound = (value[0].numel()) ** -0.5
+            state[key] = (torch.rand(value.shape, generator=gen) * 2 - 1) * bound
+        elif key.endswith(".bias"):
+            state[key] = torch.zeros(value.shape)
+        else:
+            state[key] = torch.ones(value.shape)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, path)
+    return path
+
+
+def write_text_table(cfg: AWAMConfig, seed: int, path, rows: int = 24) -> Path:
+    """A seeded random precomputed caption table for every caption of `cfg` (contexts N(0, 0.1^2), each
+    caption's rows past a seeded length zero), in export.text_table's file format."""
+    import numpy as np
+
+    from export.text_table import CaptionTable, save_table_file
+    from runtime.text import all_captions
+
+    captions = tuple(all_captions(cfg.to_dict()))
+    rows = min(rows, cfg.text.n_tokens)
+    rng = np.random.default_rng([seed, 444])
+    contexts = (rng.standard_normal((len(captions), rows, cfg.backbone.text_dim)) * 0.1).astype(np.float32)
+    lengths = rng.integers(rows // 2, rows + 1, len(captions))
+    contexts[np.arange(rows)[None, :] >= lengths[:, None]] = 0.0
+    return save_table_file(path, CaptionTable(captions, contexts, "random", f"random seed {seed}"))
+
+
 def write_random_composed(cfg: AWAMConfig, seed: int, out, *, dit_dtype=torch.bfloat16, lora_rank: int = 16,
                           max_shard_bytes: int = 2 * 1024**3) -> dict[str, Path]:
-    """All pieces of a random-init composed checkpoint under `out`; returns {'dit', 'adapter', 'planner'}."""
+    """All pieces of a random-init composed checkpoint under `out`; returns {'dit', 'adapter', 'planner'}
+    plus 'vae' (Wan2.2 VAE presets) and 'text_table' (umT5 presets)."""
     out = Path(out)
     write_dit_shards(cfg, seed, out / "dit", dit_dtype, max_shard_bytes)
     write_lora_adapter(cfg, seed, out / "adapter", rank=lora_rank)
     write_planner_file(cfg, seed, out / "planner.safetensors")
-    return {"dit": out / "dit", "adapter": out / "adapter", "planner": out / "planner.safetensors"}
+    paths = {"dit": out / "dit", "adapter": out / "adapter", "planner": out / "planner.safetensors"}
+    if cfg.image_encoder.kind == "wan2.2-vae":
+        paths["vae"] = write_vae_pth(cfg, seed, out / "Wan2.2_VAE.pth")
+    if cfg.text.kind == "umt5-xxl":
+        paths["text_table"] = write_text_table(cfg, seed, out / "text_table.npz")
+    return paths

@@ -228,3 +228,40 @@ def test_fp16_export_keeps_softmax_norms_and_io_in_fp32_and_replays_its_fixtures
             assert types.get(node.input[0]) == onnx.TensorProto.FLOAT, (node.op_type, node.name)
     report = check_bundle_fixtures(str(tmp_path / "B"))
     assert report["ok"], report
+
+
+def tiny_with_wan_vae():
+    """Two tiny blocks behind a reduced Wan2.2 VAE (z 16) and an external (table) text path."""
+    from models.config import ImageEncoderConfig, TextConfig
+
+    cfg = two_block_tiny()
+    return dataclasses.replace(cfg, image_encoder=ImageEncoderConfig(kind="wan2.2-vae", z_dim=16,
+                                                                     channels=(8, 16, 32, 32), decoder_dim=12),
+                               text=TextConfig(kind="umt5-xxl", n_tokens=16))
+
+
+def test_vae_pth_is_checked_by_key_and_exports_with_a_precomputed_text_table(tmp_path):
+    """The Wan2.2 VAE piece (official .pth layout, weights_only + mmap) and the caption table file: a
+    composed model with both exports streaming, and a VAE file missing a key is refused naming it."""
+    from export.streaming import write_streaming_bundle
+    from export.text_table import load_table_file
+    from runtime.fixtures_check import check_bundle_fixtures
+
+    cfg = tiny_with_wan_vae()
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, num_layers=1))
+    paths = write_random_composed(cfg, 0, tmp_path / "ck", lora_rank=4)
+    assert set(paths) == {"dit", "adapter", "planner", "vae", "text_table"}
+    table = load_table_file(paths.pop("text_table"))
+    source = ComposedSource(cfg, **paths)
+    write_streaming_bundle(source, tmp_path / "B", source_string="test", text_table=table, progress_stream=None)
+    report = check_bundle_fixtures(str(tmp_path / "B"))
+    assert report["ok"], report
+
+    state = torch.load(paths["vae"], weights_only=True)
+    gone = sorted(state)[3]
+    torch.save({k: v for k, v in state.items() if k != gone}, tmp_path / "bad.pth")
+    with pytest.raises(CheckpointError, match=rf"bad\.pth: missing key '{gone}'"):
+        ComposedSource(cfg, **{**paths, "vae": tmp_path / "bad.pth"})
+    torch.save({"weights": [1, 2]}, tmp_path / "odd.pth")
+    with pytest.raises(CheckpointError, match=r"odd\.pth: expected a flat state dict"):
+        ComposedSource(cfg, **{**paths, "vae": tmp_path / "odd.pth"})
