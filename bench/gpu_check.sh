@@ -6,8 +6,8 @@
 #                                          # disk, ~12 GB RAM, 30-60 min on CPU cores for the export)
 #
 # Steps: (1) a venv with this project and onnxruntime-gpu instead of onnxruntime; (2) the fp32 and fp16
-# real-size bundles (random-init wan2.2-ti2v-5b-standin in the official layouts: bf16 DiT shards + a peft
-# LoRA adapter + the planner file, exported streaming), unless BUNDLE_DIR (fp16) is given; (3) the
+# real-size bundles (random-init wan2.2-ti2v-5b in the official layouts: bf16 DiT shards + a peft LoRA
+# adapter + Wan2.2_VAE.pth + the planner file + a precomputed caption table, exported streaming), unless BUNDLE_DIR (fp16) is given; (3) the
 # fixture self-test (awam verify) with CUDAExecutionProvider for each bundle; (4) per-stage latency at
 # 1280x704 in full, fixed-B15 and adaptive mode, printed next to the paper's A100 figures (320 / 190 /
 # 170 ms) and the backbone's FLOP floor. Results go to gpu_check_out/ (logs + JSON).
@@ -34,14 +34,14 @@ else
   CK="$OUT/checkpoint"
   if [ ! -f "$CK/planner.safetensors" ]; then
     "$PY" -c "from models.config import preset; from models.official_layout import write_random_composed; \
-write_random_composed(preset('wan2.2-ti2v-5b-standin'), 0, '$CK')"
+write_random_composed(preset('wan2.2-ti2v-5b'), 0, '$CK')"
   fi
   BUNDLES=()
   for DT in fp16 fp32; do
     if [ ! -f "$OUT/B_$DT/manifest.json" ]; then
-      # per-graph fixtures of one segment, one head and the small graphs keep the CPU export shorter
-      "$PY" -m awam export --preset wan2.2-ti2v-5b-standin --dit "$CK/dit" --adapter "$CK/adapter" \
-        --planner "$CK/planner.safetensors" --dtype "$DT" --fixtures 1 --out "$OUT/B_$DT" 2>&1 | tee "$OUT/export_$DT.log"
+      "$PY" -m awam export --preset wan2.2-ti2v-5b --dit "$CK/dit" --adapter "$CK/adapter" --vae "$CK/Wan2.2_VAE.pth" \
+        --text-table "$CK/text_table.npz" --planner "$CK/planner.safetensors" --dtype "$DT" --fixtures 1 \
+        --out "$OUT/B_$DT" 2>&1 | tee "$OUT/export_$DT.log"
     fi
     BUNDLES+=("$OUT/B_$DT")
   done

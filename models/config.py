@@ -276,9 +276,9 @@ def wan22_ti2v_5b() -> AWAMConfig:
 def wan22_real_width(num_layers: int = 30, exits: tuple[int, ...] = (5, 9, 15, 18, 22, 30), width: int = 1280,
                      height: int = 704, head: HeadConfig | None = None, scorer: ScorerConfig | None = None,
                      name: str = "wan2.2-ti2v-5b-standin") -> AWAMConfig:
-    """The real DiT widths (dim 3072, ffn 14336, 24 heads, text 4096, z 48) with local stand-ins for the
-    VAE encoder (tiny-conv, z 48) and umT5 (tiny-transformer to 4096), so it exports with this branch's
-    text path; depth, exits, camera size, head and scorer can be reduced (tests, the 352x640 run)."""
+    """The real DiT widths (dim 3072, ffn 14336, 24 heads, text 4096, z 48) with cheap local stand-ins for
+    the Wan2.2 VAE (tiny-conv, z 48) and umT5 (tiny-transformer to 4096, its caption table encoded at
+    export); depth, exits, camera size, head and scorer can be reduced (tests, the 352x640 run)."""
     real = wan22_ti2v_5b()
     return dataclasses.replace(
         real, name=name, backbone=dataclasses.replace(real.backbone, num_layers=num_layers),
