@@ -8,8 +8,8 @@ against its range and against the graphs' IO shapes (docs/bundle.md, "Semantic v
 - gamma: at least one weighted component, every weight finite and > 0, no component twice;
 - preprocessing.backbone size == image_encoder input `image` [1, 3, H, W] == model.config.camera size;
   preprocessing.scorer size == scorer_image input `image` [1, 3, Hs, Ws];
-- text.n_tokens == the text graph's `token_ids` [1, n] (schema-1 bundles with a text graph only; the
-  schema-2 text-context table is checked against the prologue's `text_context` by runtime.text_table);
+- text.n_tokens == the prologue's `text_context` [1, n, D] (schema 2; the table's rows are checked by
+  runtime.text_table), or the text graph's `token_ids` [1, n] in a schema-1 bundle;
 - every noise input (video_noise, each head's noise_init / noise_steps) == the shape the runtime draws
   from model.config (`runtime.noise.noise_shapes`: DDIM step count, horizon, camera and VAE strides);
 - heads: ego_status [1, 8], history [1, 12], trajectory [1, horizon, action_dim]; scorer_traj reads
@@ -113,7 +113,13 @@ def check_graph_shapes(manifest: Mapping, graphs: Mapping, exits: tuple[int, ...
             graphs["scorer_image"], "input", "image")
 
     text_graph = manifest["text"].get("graph")
-    if text_graph is not None:
+    if text_graph is None:  # schema 2: the text-context table feeds the prologue's text_context [1, n, D]
+        context = tuple(_shape(graphs["prologue"], "input", "text_context"))
+        n_tokens = manifest["text"]["n_tokens"]
+        if len(context) != 3 or context[1] != n_tokens:
+            raise _error("text.n_tokens", n_tokens, f"but {graphs['prologue'].file.rel} input 'text_context' has "
+                         f"shape {list(context)}")
+    else:
         _expect("text.n_tokens", (1, manifest["text"]["n_tokens"]), graphs[text_graph], "input", "token_ids")
         context = _shape(graphs[text_graph], "output", "text_context")
         _expect(f"graphs.{text_graph} output text_context", context, graphs["prologue"], "input", "text_context")
