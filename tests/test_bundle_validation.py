@@ -252,7 +252,7 @@ def table_of(root):
 def test_text_table_loads_and_covers_every_caption(bundle):
     from runtime.text import all_captions
 
-    loaded = load_bundle(bundle)
+    loaded = load_bundle(bundle, allow_unsigned=True)
     assert list(loaded.text.captions) == all_captions(tiny().to_dict())
     row = loaded.text.lookup("Vehicle fast turning left at 12.3 m/s in urban environment.")
     assert row.shape == (12, 64) and not row.flags.writeable
@@ -330,7 +330,7 @@ def test_text_encoder_graph_layout_of_schema_1_is_refused(bundle):
 def test_unknown_caption_is_a_bundle_error_naming_the_table(bundle):
     from runtime.text_table import UnknownCaption
 
-    loaded = load_bundle(bundle)
+    loaded = load_bundle(bundle, allow_unsigned=True)
     with pytest.raises(BundleError) as info:
         loaded.text.lookup("Vehicle flying at 5.0 m/s in urban environment.")
     assert isinstance(info.value, UnknownCaption)
