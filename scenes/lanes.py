@@ -84,18 +84,18 @@ class LaneMap:
         """True where the point lies in an on-route lane (pdm_scorer.py v1.1 L288-291)."""
         return ((self.lookup(xy) & self.route_words) != 0).any(-1)
 
-    def distance_to_centreline(self, xy: np.ndarray, band_m: tuple[float, float] = (0.28, 0.72)) -> np.ndarray:
+    def distance_to_centreline(self, xy: np.ndarray, band_m: tuple[float, float] = (0.15, 0.85)) -> np.ndarray:
         """Distance (m) of points [K, 2] to the centreline: a bilinearly sampled 0.25 m distance transform
-        (error < 0.2 m: line pixelisation 0.125 m plus interpolation), recomputed exactly for points whose
+        (error measured < 0.25 m: line pixelisation plus interpolation), recomputed exactly for points whose
         raster distance falls in `band_m` (around the 0.5 m lane-keeping limit) or that lie off the grid."""
         if self._distance is None:
             rows, cols = grid_shape()
             line = np.full((rows, cols), 255, np.uint8)
             cv2.polylines(line, [_to_pixels(self.centreline)], False, 0, thickness=1)
-            self._distance = cv2.distanceTransform(line, cv2.DIST_L2, 5).astype(np.float64) * RESOLUTION_M
+            self._distance = cv2.distanceTransform(line, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64) * RESOLUTION_M
         rows, cols = self._distance.shape
-        fx = (xy[:, 0] - X_MIN_M) / RESOLUTION_M - 0.5
-        fy = (Y_MAX_M - xy[:, 1]) / RESOLUTION_M - 0.5
+        fx = (xy[:, 0] - X_MIN_M) / RESOLUTION_M  # roadmap._to_pixels puts pixel centres on integer coordinates
+        fy = (Y_MAX_M - xy[:, 1]) / RESOLUTION_M
         inside = (fx >= 0) & (fx < cols - 1) & (fy >= 0) & (fy < rows - 1)
         c0 = np.clip(np.floor(fx).astype(np.int64), 0, cols - 2)
         r0 = np.clip(np.floor(fy).astype(np.int64), 0, rows - 2)
@@ -104,9 +104,17 @@ class LaneMap:
         out = ((1 - u) * (1 - v) * d[r0, c0] + u * (1 - v) * d[r0, c0 + 1] + (1 - u) * v * d[r0 + 1, c0]
                + u * v * d[r0 + 1, c0 + 1])
         index = np.flatnonzero(~inside | ((out > band_m[0]) & (out < band_m[1])))
-        for start in range(0, index.size, 2048):
-            chunk = index[start:start + 2048]
-            out[chunk] = project(self.centreline, xy[chunk])[1]
+        index = index[np.argsort(xy[index, 0], kind="stable")]  # x-sorted chunks are compact: few segments each
+        a, b = self.centreline[:-1], self.centreline[1:]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        for start in range(0, index.size, 512):
+            chunk = index[start:start + 512]
+            pts = xy[chunk]
+            reach = out[chunk].max() + 1.0  # the nearest segment is within the raster distance + its error
+            near = ((lo <= pts.max(axis=0) + reach) & (hi >= pts.min(axis=0) - reach)).all(axis=1)
+            if not near.any() or not inside[chunk].all():
+                near[:] = True
+            out[chunk] = _segment_distance(a[near], b[near], pts)
         return out
 
     def in_intersection(self, xy: np.ndarray) -> np.ndarray:
@@ -268,6 +276,15 @@ def _extend(xy: np.ndarray, heading_start: float, heading_end: float) -> np.ndar
     back = xy[0] - PATH_EXTENSION_M * np.array([np.cos(heading_start), np.sin(heading_start)])
     front = xy[-1] + PATH_EXTENSION_M * np.array([np.cos(heading_end), np.sin(heading_end)])
     return np.concatenate([back[None], xy, front[None]])
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance of points [P, 2] to the nearest of segments a -> b [K, 2]."""
+    seg = b - a
+    rel = points[:, None, :] - a[None]
+    u = np.clip(np.einsum("pkd,kd->pk", rel, seg) / np.maximum(np.einsum("kd,kd->k", seg, seg), 1e-12), 0.0, 1.0)
+    diff = rel - u[..., None] * seg[None]
+    return np.sqrt(np.einsum("pkd,pkd->pk", diff, diff).min(axis=1))
 
 
 def project(path: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -207,9 +207,16 @@ def test_lane_keeping_fails_after_2_s_off_the_centreline():
     offset[:, 1] = np.minimum(TIMES_S, 0.5) * 2.0  # 1 m off the centreline from 0.5 s on
     assert metric(scene, offset, "lane_keeping", "epdms") == 0.0
     assert metric(scene, straight(10.0), "lane_keeping", "epdms") == 1.0
-    lanes = lane_map(scene)
-    points = np.random.default_rng(0).uniform([-50, -3], [150, 3], (500, 2))
-    np.testing.assert_allclose(lanes.distance_to_centreline(points) > 0.5, project(lanes.centreline, points)[1] > 0.5)
+    # the raster distance (refined near the limit) classifies exactly as the exact projection does
+    from scenes.io import load_scene
+    from tests.test_scenes_fixtures import FIXTURES
+
+    for name in ("fixtures-000004.npz", "fixtures-000010.npz"):
+        lanes = lane_map(load_scene(FIXTURES / name))
+        rng = np.random.default_rng(1)
+        points = lanes.centreline[1:-1][rng.integers(0, len(lanes.centreline) - 2, 4000)] + rng.normal(0, 0.6, (4000, 2))
+        exact = project(lanes.centreline, points)[1]
+        assert np.array_equal(lanes.distance_to_centreline(points) > 0.5, exact > 0.5)
 
 
 def test_ep_is_referenced_to_pdm_closed_and_cached_per_scene():
