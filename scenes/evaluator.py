@@ -159,7 +159,7 @@ def raw_metrics(scene: Scene, proposals: np.ndarray) -> dict[str, np.ndarray]:
     rear_in_junction = lanes.in_intersection(states[..., :2])
     agents = _agent_geometry(scene)
     ttc_v1, ttc_v2 = _time_to_collision(scene, agents, states, centres, speed, multi | off_road | rear_in_junction)
-    progress, lateral = _progress(lanes.centreline, centres)
+    progress = _progress(lanes.centreline, centres)
     return {"nc": _no_at_fault_collisions(scene, agents, states, centres, corners, speed, multi | off_road),
             "dac": (~off_road.any(axis=1)).astype(np.float64),  # scorer v1.1 L351-358
             "ddc_v1": _driving_direction(centres, oncoming), "ddc_v2": _driving_direction(centres, oncoming & ~centre_in_junction),
@@ -314,11 +314,11 @@ def _driving_direction(centres, oncoming) -> np.ndarray:
     return np.where(worst < DDC_FULL_M, 1.0, np.where(worst < DDC_HALF_M, 0.5, 0.0))
 
 
-def _progress(centreline, centres) -> tuple[np.ndarray, None]:
+def _progress(centreline, centres) -> np.ndarray:
     """scorer v1.1 L398-412: centre progress along the route centreline between t = 0 and 4 s, >= 0."""
     start, _ = project(centreline, centres[:, 0, :2])
     end, _ = project(centreline, centres[:, -1, :2])
-    return np.maximum(end - start, 0.0), None
+    return np.maximum(end - start, 0.0)
 
 
 def _lane_keeping(lanes, centres, in_junction) -> np.ndarray:

@@ -3,9 +3,9 @@
 Simplification (documented in scenes/README.md): NAVSIM tracks the plan with an LQR controller and a
 kinematic bicycle model. Here the ego follows a C1 cubic-Hermite interpolation of the 8 poses exactly:
 positions through (0, 0) at t = 0 and the 8 poses, with the current ego velocity as the tangent at t = 0,
-central differences inside and a one-sided difference at the end; the heading follows the direction of
+central differences inside and the last chord's speed along the last heading at the end; the heading follows the direction of
 motion (see rollout_kinematics). Velocities are the curve's analytic derivative; the comfort filters are
-NAVSIM's (scenes/comfort.py). `derivative` (a Savitzky-Golay window of 15) is kept for other readers.
+NAVSIM's (scenes/comfort.py).
 """
 from __future__ import annotations
 
@@ -18,8 +18,6 @@ from scenes.scene import EVAL_HZ, EVAL_STATES, FUTURE_POSES, POSE_INTERVAL_S
 
 DT_S = 1.0 / EVAL_HZ
 HEADING_FROM_MOTION_MPS = 0.5
-SAVGOL_WINDOW = 15
-SAVGOL_ORDER = 2
 
 
 @lru_cache(maxsize=2)
@@ -108,26 +106,3 @@ def rollout_kinematics(trajectories: np.ndarray, velocity_mps: np.ndarray, yaw_r
     return {"poses": np.concatenate([xy, heading[..., None]], axis=-1), "velocity": velocity,
             "speed": speed, "lon_speed": lon_speed, "lon_acc": lon_acc,
             "lat_acc": np.zeros_like(lon_acc)}
-
-
-@lru_cache(maxsize=4)
-def savgol_matrix(length: int, deriv: int, window: int = SAVGOL_WINDOW, order: int = SAVGOL_ORDER) -> np.ndarray:
-    """D [length, length]: D @ signal is the deriv-th time derivative (per second at DT_S sampling)."""
-    window = min(window, length if length % 2 else length - 1)
-    half = window // 2
-    matrix = np.zeros((length, length))
-    for i in range(length):
-        start = min(max(i - half, 0), length - window)
-        t = (np.arange(start, start + window) - i) * DT_S
-        vander = np.vander(t, order + 1, increasing=True)  # columns t^0 ... t^order
-        coeffs = np.linalg.pinv(vander)  # [order+1, window]
-        factorial = float(np.prod(np.arange(1, deriv + 1))) if deriv else 1.0
-        matrix[i, start:start + window] = coeffs[deriv] * factorial if deriv <= order else 0.0
-    return matrix
-
-
-def derivative(signal: np.ndarray, deriv: int, axis: int = 1) -> np.ndarray:
-    """Savitzky-Golay derivative of `signal` sampled at 10 Hz along `axis`."""
-    signal = np.moveaxis(np.asarray(signal, np.float64), axis, -1)
-    out = signal @ savgol_matrix(signal.shape[-1], deriv).T
-    return np.moveaxis(out, -1, axis)
