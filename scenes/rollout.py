@@ -3,9 +3,9 @@
 Simplification (documented in scenes/README.md): NAVSIM tracks the plan with an LQR controller and a
 kinematic bicycle model. Here the ego follows a C1 cubic-Hermite interpolation of the 8 poses exactly:
 positions through (0, 0) at t = 0 and the 8 poses, with the current ego velocity as the tangent at t = 0,
-central differences inside and the last chord's speed along the last heading at the end; the heading follows the direction of
-motion (see rollout_kinematics). Velocities are the curve's analytic derivative; the comfort filters are
-NAVSIM's (scenes/comfort.py).
+central differences inside and the last chord's speed along the last heading at the end; the heading
+follows the direction of motion (see rollout_kinematics). Velocities are the curve's analytic derivative;
+the comfort filters are NAVSIM's (scenes/comfort.py).
 """
 from __future__ import annotations
 
