@@ -118,7 +118,8 @@ def test_exported_single_frame_graph_matches_pytorch(small, tmp_path):
     exported = export_graph(module, {"image": image}, ["latent"], tmp_path / "image_encoder.onnx")
     proto = onnx.load(str(exported.path))
     stored = sum(int(np.prod(t.dims)) for t in proto.graph.initializer)
-    assert stored <= sum(b.numel() for b in module.buffers())  # no 3-D kernels, no time_conv, no decoder
+    assert stored <= sum(b.numel() for b in module.buffers())  # no time_conv, no log_var rows, no decoder
+    assert max(len(t.dims) for t in proto.graph.initializer) == 4  # 2-D kernels only, no [O, I, 3, 3, 3]
     session = ort.InferenceSession(str(exported.path), providers=["CPUExecutionProvider"])
     (latent,) = session.run(["latent"], {"image": image.numpy()})
     with torch.no_grad():
