@@ -107,6 +107,9 @@ def load_table_file(path) -> CaptionTable:
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("captions", "contexts") if k not in data.files]
+            if missing:
+                raise KeyError(missing[0])
             captions = tuple(str(c) for c in data["captions"])
             contexts = np.asarray(data["contexts"])
             encoder = str(data["encoder"]) if "encoder" in data.files else "external"

@@ -117,11 +117,16 @@ def test_trimmed_encoding_equals_the_padded_masked_run(small_encoder, tokenizer_
     assert not torch.allclose(trimmed[0][:3], trimmed[1][:3])  # the bias makes rows position-aware
 
 
-def test_caption_table_from_umt5_covers_the_config(small_encoder, tokenizer_dir):
-    cfg = tiny()  # text_dim 64 = the small encoder's width; room for every caption's tokens
-    cfg = dataclasses.replace(cfg, text=dataclasses.replace(cfg.text, n_tokens=64))
+@pytest.fixture(scope="module")
+def umt5_table(small_encoder, tokenizer_dir):
+    """(config, table): tiny's captions through the small umT5 (text_dim 64 = its width, 64 token rows)."""
+    cfg = dataclasses.replace(tiny(), text=dataclasses.replace(tiny().text, n_tokens=64))
+    return cfg, umt5_caption_table(cfg, small_encoder, UMT5Tokenizer(tokenizer_dir), progress_stream=None)
+
+
+def test_caption_table_from_umt5_covers_the_config(small_encoder, tokenizer_dir, umt5_table):
+    cfg, table = umt5_table
     tok = UMT5Tokenizer(tokenizer_dir)
-    table = umt5_caption_table(cfg, small_encoder, tok, progress_stream=None)
     assert list(table.captions) == all_captions(cfg.to_dict())
     lengths = [len(tok(c)) for c in table.captions]
     assert table.contexts.shape == (len(table.captions), max(lengths), 64) and max(lengths) < 64
@@ -135,6 +140,25 @@ def test_caption_table_from_umt5_covers_the_config(small_encoder, tokenizer_dir)
     narrow = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, text_dim=32))
     with pytest.raises(ValueError, match="text_dim"):
         umt5_caption_table(narrow, small_encoder, tok, progress_stream=None)
+
+
+def test_table_file_round_trip_and_refusals(umt5_table, tmp_path):
+    from export.text_table import CaptionTable, TextTableError, load_table_file, save_table_file
+
+    cfg, table = umt5_table
+    # a precomputed file may hold more captions, in any order: the bundle keeps the config's, sorted
+    extra = CaptionTable(("Vehicle flying.",) + table.captions[::-1],
+                         np.concatenate([table.contexts[:1], table.contexts[::-1]]), table.encoder, table.tokenizer)
+    loaded = load_table_file(save_table_file(tmp_path / "t.npz", extra))
+    assert loaded.captions == extra.captions and loaded.tokenizer == table.tokenizer
+    checked = check_table(loaded, cfg, "t.npz")
+    assert checked.captions == table.captions and np.array_equal(checked.contexts, table.contexts)
+    short = CaptionTable(table.captions[1:], table.contexts[1:], table.encoder, table.tokenizer)
+    with pytest.raises(TextTableError, match=r"t.npz: 1 of the 1212 captions .* missing, first 'Vehicle cruising"):
+        check_table(load_table_file(save_table_file(tmp_path / "t.npz", short)), cfg, "t.npz")
+    np.savez(tmp_path / "bad.npz", captions=np.array(["a"]))
+    with pytest.raises(TextTableError, match="bad.npz: missing array 'contexts'"):
+        load_table_file(tmp_path / "bad.npz")
 
 
 def test_loads_the_checkpoint_by_name_in_bf16(small_encoder, tmp_path):
