@@ -289,7 +289,7 @@ def run(args) -> int:
     rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads, pub)
     _plans_picture(rows, out / "plans.png")
     _banner("summary")
-    _summary(out, traces, rows, bundle, trusted_key)
+    _summary(out, traces, rows, bundle, pub)
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))
     return 0 if mismatches == 0 else 1

@@ -140,9 +140,12 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
     entries, cases = {}, {}
     total = 3 + 2 * len(cfg.exits) + 1
     known = set()
+    from awam.progress import bar
+
+    pbar = None if progress_stream is None else bar(total, "export", progress_stream)
 
     def export(spec: GraphSpec, inputs: dict) -> dict:
-        _progress(progress_stream, len(entries), total, f"graph {spec.name}", start)
+        _progress(pbar, len(entries), f"graph {spec.name}")
         t0 = time.monotonic()
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in inputs.items()}
         # the tracer's own run is the PyTorch reference: one forward per graph, not two
@@ -211,7 +214,7 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
     (fixtures / "index.json").write_text(json.dumps(index, indent=1) + "\n", encoding="utf-8")
     summary.fixture_plans = len(index["plans"])
 
-    _progress(progress_stream, total, total, "validating with runtime.bundle", start)
+    _progress(pbar, total, "validating with runtime.bundle")
     from runtime.bundle import load_bundle
 
     load_bundle(root, allow_unsigned=True)  # unsigned until `awam export --key` / `awam sign` signs it

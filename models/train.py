@@ -115,7 +115,8 @@ def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None,
         for scene in scenes[start:start + chunk]:
             frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command,
                           seed=int(scene.seed))
-            x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(cfg, frame).items()}
+            x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(cfg, frame).items()
+                 if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
             text = model.text_features(x["token_ids"])
             z0 = model.encode_image(x["backbone_image"])
             state = model.prologue(None, x["video_noise"], z0=z0, text_features=text)

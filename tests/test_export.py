@@ -254,7 +254,7 @@ def test_text_table_of_the_export_covers_every_caption_and_is_refused_when_tampe
     assert manifest["text"]["encoder"] == "tiny-transformer" and manifest["text"]["tokenizer"] == "awam-words-v1"
     table = np.load(bundle / entry["file"], allow_pickle=False)
     np.testing.assert_array_equal(table, model_caption_table(model).contexts)  # exactly what the encoder gives
-    assert compare_text_contexts(load_bundle(bundle), model)[0]["ok"]
+    assert compare_text_contexts(load_bundle(bundle, allow_unsigned=True), model)[0]["ok"]
 
     copy = tmp_path / "B"
     shutil.copytree(bundle, copy)

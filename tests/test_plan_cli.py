@@ -29,7 +29,7 @@ def bundle(tmp_path_factory):
 
 
 def awam_plan(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "awam", "plan", *args, "--threads", "1", "--warm-up", "0"], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "awam", "plan", *args, "--threads", "1", "--warm-up", "0", "--allow-unsigned"], cwd=REPO,
                           capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
 
 
