@@ -262,11 +262,11 @@ def test_text_table_of_the_export_covers_every_caption_and_is_refused_when_tampe
     tampered[100, 0, 0] += 0.5
     np.save(copy / entry["file"], tampered)
     with pytest.raises(BundleError, match=r"text/contexts.npy: sha256 .* \(file changed\)"):
-        load_bundle(copy)
+        load_bundle(copy, allow_unsigned=True)
     data = json.loads((copy / "manifest.json").read_text())  # (the module's manifest fixture is edited elsewhere)
     data["text"]["contexts"].update(_file_entry(copy, copy / entry["file"]))  # re-hashed and re-signed: loads
     (copy / "manifest.json").write_text(json.dumps(sign(data)))
-    (row,) = compare_text_contexts(load_bundle(copy), model)  # verify catches the wrong context
+    (row,) = compare_text_contexts(load_bundle(copy, allow_unsigned=True), model)  # verify catches the wrong context
     assert not row["ok"] and row["max_abs"] == pytest.approx(0.5, abs=1e-6)
 
 
