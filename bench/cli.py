@@ -162,7 +162,7 @@ def _soak(args) -> int:
     if args.soak < 1:
         raise ValueError(f"--soak must be >= 1, got {args.soak}")
     rep = run_soak(load_bundle(args.bundle, **trust_kwargs(args, "awam bench")), args.soak, args.threads)
-    print(f"soak {rep['frames']} frames in {rep['seconds']:.0f} s: RSS {rep['rss_start_mb']:.1f} MB (first 10%) -> "
+    print(f"soak {rep['frames']} frames in {rep['seconds']:.0f} s: RSS {rep['rss_start_mb']:.1f} MB (after 10%) -> "
           f"{rep['rss_end_mb']:.1f} MB, growth {rep['growth_mb']:+.2f} MB ({rep['growth_pct']:+.2f}%); "
           f"{rep['frames']} repeated plans of one frame: {rep['repeat_mismatches']} differ")
     return 0 if rep["repeat_mismatches"] == 0 else 1

@@ -3,8 +3,9 @@ repeated plans of one frame that must be bit-identical.
 
 Frames: seeded `runtime`-side frames (a smooth random image at the camera size, a straight history at
 0-14 m/s, a random command; noise seed = frame index), so no torch is needed. RSS is read from
-/proc/self/status (VmRSS, Linux) every N/20 plans; growth is reported from the mean of the first 10% of
-samples to the last sample, in MB and %. Repetition: plan frame 0 with seed 0 N times and compare each
+/proc/self/status (VmRSS, Linux) every N/20 plans; growth is reported from the RSS after the first 10% of
+the plans (warm-up allocations, opencv and onnxruntime arenas, the caption cache filling) to the RSS
+after the last, in MB and %. Repetition: plan frame 0 with seed 0 N times and compare each
 trajectory, components and Q with the first bit for bit.
 """
 from __future__ import annotations
@@ -51,8 +52,9 @@ def run_soak(bundle, frames: int, threads: int, stream=sys.stdout) -> dict:
             samples.append((k + 1, rss_mb()))
             print(f"  soak {k + 1:>7}/{frames}  RSS {samples[-1][1]:8.1f} MB  {time.monotonic() - t0:7.1f} s",
                   file=stream, flush=True)
-    head = [mb for _, mb in samples[: max(len(samples) // 10, 1)]]
-    start_mb, end_mb = float(np.mean(head)), samples[-1][1]
+    # growth from the end of the first 10% of the frames (one-time allocations done) to the last frame
+    start_mb = next(mb for k, mb in samples if k >= max(frames // 10, 1))
+    end_mb = samples[-1][1]
     frame = soak_frame(runtime.config, 0)
     first = runtime.plan(*frame, seed=0, mode="trace")
     mismatches = 0

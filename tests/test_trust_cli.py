@@ -316,3 +316,18 @@ def test_generate_workers_die_with_their_parent(tmp_path):
             os.kill(w, signal.SIGKILL)
         if proc.poll() is None:
             proc.kill()
+
+
+def test_bench_soak_reports_rss_growth_and_identical_repeats(fake):
+    proc = awam("bench", fake, "--allow-unsigned", "--soak", 4, "--threads", 1)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "growth" in proc.stdout and "MB" in proc.stdout and "4 repeated plans of one frame: 0 differ" in proc.stdout
+
+
+def test_memory_limit_option_refuses_a_bundle_over_it(fake, tmp_path):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "f.png"), np.zeros((90, 160, 3), np.uint8))
+    proc = awam("plan", fake, "--allow-unsigned", "--memory-limit-mb", 0.05, "--image", tmp_path / "f.png",
+                "--speed", 5, "--command", "straight")
+    one_line_refusal(proc, "memory limit")
