@@ -165,6 +165,16 @@ class Runtime:
             self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
             self._noise_shapes[head_noise_steps_key(b)] = store.shape(f"noise_steps@{b}")[1:]
 
+    @classmethod
+    def from_path(cls, path, *, trusted_keys=None, allow_unsigned: bool = False, release_state=None,
+                  memory_limit_bytes: int | None = None, **kwargs) -> "Runtime":
+        """load_bundle(path, trusted_keys=..., ...) then Runtime(bundle, **kwargs): refuses an unsigned
+        bundle, a bad signature or an unknown key before any session exists."""
+        from runtime.bundle import load_bundle
+
+        return cls(load_bundle(path, trusted_keys=trusted_keys, allow_unsigned=allow_unsigned,
+                               release_state=release_state, memory_limit_bytes=memory_limit_bytes), **kwargs)
+
     def warm_up(self, frames: int = 1) -> None:
         """Plan `frames` blank frames through every exit so that one-time costs (first-call allocations,
         opencv and onnxruntime thread pools) stay out of the first real frame's timings."""
@@ -219,6 +229,22 @@ class Runtime:
         if exit is not None:
             raise PlanError(f"exit is only for mode 'fixed' (mode is {mode!r})")
         return [exits[-1]] if mode == "full" else list(exits)
+
+    def _first_non_finite(self, exit_block: int) -> tuple[str, str]:
+        """(stage, store key) of the earliest stage output that is non-finite, for an exit whose trajectory
+        is. Only on that failure path: the stages up to the exit are run again on the same bound inputs
+        (deterministic) and each output is checked as it is produced."""
+        store, run, exits = self.runner.store, self.runner.run, self.bundle.exits
+        if not np.all(np.isfinite(store.read("text_context"))):
+            return "text", "text_context"
+        steps = [("image_encoder", ("latent",)), ("prologue", ("hidden#0", "e0", "context"))]
+        steps += [(f"segment@{e}", (f"hidden#{(j + 1) % 2}",)) for j, e in enumerate(exits[:exits.index(exit_block) + 1])]
+        for stage, keys in steps:
+            run(stage)
+            for key in keys:
+                if not np.all(np.isfinite(store.read(key))):
+                    return stage, key
+        return f"head@{exit_block}", f"trajectory@{exit_block}"
 
     def _exit_cost_ms(self, segments_run: int, exit_block: int) -> float:
         """Predicted ms to decode and score `exit_block` when `segments_run` segments have run."""
@@ -308,9 +334,15 @@ class Runtime:
                 run(key)
                 timings[key] = (clock() - t) * 1e3
             trajectory = store.read(f"trajectory@{b}")[0]
-            _check_finite(trajectory, f"head@{b}", "trajectory")
+            if not np.all(np.isfinite(trajectory)):
+                stage, key = self._first_non_finite(b)
+                raise PlanError(f"stage '{stage}' produced a non-finite '{key}' (the trajectory of exit {b} is "
+                                "NaN/inf); no plan is returned")
             components = store.read(f"components@{b}")[0]
-            _check_finite(components, f"scorer_traj@{b}", "components")
+            if not np.all(np.isfinite(components)):
+                feature_ok = np.all(np.isfinite(store.read("image_feature")))
+                _check_finite(components, f"scorer_traj@{b}" if feature_ok else "scorer_image",
+                              "components" if feature_ok else "image_feature")
             attempt = ExitAttempt(b, trajectory, components, self.gamma.q(components))
             if not math.isfinite(attempt.q):
                 raise PlanError(f"Q of exit {b} is {attempt.q} (Gamma of the scorer_traj@{b} components)")

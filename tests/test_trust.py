@@ -318,9 +318,9 @@ def test_float_exit_and_string_deadline_are_named_errors(runtime):
         runtime.plan(IMAGE, HISTORY, STRAIGHT, seed=0, deadline_ms="10")
 
 
-def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys):
-    """A head whose weights make NaN: the plan is refused, naming head@9, instead of returning NaN."""
-    rel = "graphs/head_9.onnx"
+def _nan_output(bundle, keys, name) -> None:
+    """Graph `name` multiplies its (first) output by NaN; re-hashed and re-signed with the trusted key."""
+    rel = f"graphs/{name}.onnx"
     model = onnx.load(os.path.join(bundle, rel), load_external_data=False)
     out = model.graph.output[0].name
     for node in model.graph.node:
@@ -328,10 +328,18 @@ def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys):
     model.graph.initializer.append(numpy_helper.from_array(np.array(np.nan, np.float32), "nan_scale"))
     model.graph.node.append(helper.make_node("Mul", [f"{out}_pre", "nan_scale"], [out]))
     onnx.save(model, os.path.join(bundle, rel))
-    resign(bundle, lambda d: d["graphs"]["head_9"].update(file_entry(bundle, rel)), keys / "a.key")
+    resign(bundle, lambda d: d["graphs"][name].update(file_entry(bundle, rel)), keys / "a.key")
+
+
+@pytest.mark.parametrize("graph, stage", [("head_9", "head@9"), ("segment_5_9", "segment@9"),
+                                          ("prologue", "prologue"), ("scorer_image", "scorer_image")])
+def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys, graph, stage):
+    """A graph whose weights make NaN: the plan is refused naming the stage, instead of returning NaN."""
+    _nan_output(bundle, keys, graph)
     rt = Runtime(load_bundle(bundle, trusted_keys=[keys / "a.pub"]), intra_op_threads=1)
-    rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="fixed", exit=5)  # other exits still plan
-    with pytest.raises(PlanError, match="head@9"):
+    if stage not in ("prologue", "scorer_image"):
+        rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="fixed", exit=5)  # the exit before still plans
+    with pytest.raises(PlanError, match=f"stage '{stage}'"):
         rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="trace")
 
 
