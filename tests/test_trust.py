@@ -345,7 +345,7 @@ def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys, graph, sta
 
 def test_plan_from_threads_equals_sequential(runtime):
     """Concurrent plans on one Runtime are serialised: every thread gets exactly its sequential result."""
-    seeds = list(range(12))
+    seeds = list(range(24))
     expected = {s: runtime.plan(IMAGE, HISTORY, STRAIGHT, seed=s, mode="trace").trajectory for s in seeds}
     got, errors = {}, []
 
@@ -356,7 +356,7 @@ def test_plan_from_threads_equals_sequential(runtime):
         except Exception as exc:  # noqa: BLE001 - collected and asserted below
             errors.append(exc)
 
-    threads = [threading.Thread(target=worker, args=(seeds[k::4],)) for k in range(4)]
+    threads = [threading.Thread(target=worker, args=(seeds[k::6],)) for k in range(6)]
     for t in threads:
         t.start()
     for t in threads:
