@@ -55,6 +55,17 @@ class SkipLog:
         self._handle.write(json.dumps({"file": file, "reason": reason}) + "\n")
         self._handle.flush()
 
+    def report(self, prog: str) -> int:
+        """Print the skipped items on stderr; the exit status of the run (1 when any was skipped, else 0)."""
+        import sys
+
+        if not self.items:
+            return 0
+        print(f"{prog}: SKIPPED {len(self.items)} bad scene(s), listed in {self.side_file}:", file=sys.stderr)
+        for file, reason in self.items:
+            print(f"  {file}: {reason}", file=sys.stderr)
+        return 1
+
     def close(self) -> None:
         if self._handle is not None:
             self._handle.close()

@@ -68,8 +68,8 @@ class TraceRunReport:
     traced: int
     evaluated: bool
     seconds: float
-    skipped: list = None
-    """(file, reason) of every scene skipped with on_error='skip'."""
+    skips: object = None
+    """calibration.skip_log.SkipLog of the run: `items` are the (file, reason) skipped with on_error='skip'."""
 
 
 def _evaluator():
@@ -146,7 +146,7 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
         writer.close()
         skips.close()
     return TraceRunReport(str(out), shard, in_shard, already, traced, evaluator is not None, time.monotonic() - t0,
-                          skipped=skips.items)
+                          skips=skips)
 
 
 def record_from_result(scene_id: str, seed: int, exits: list[int], result, evaluator=None, scene=None) -> dict:
@@ -199,10 +199,4 @@ def run(args) -> int:
     print(f"traced {rep.traced} scene(s) into {rep.out} (shard {rep.shard[0]}/{rep.shard[1]}: {rep.in_shard} scenes, "
           f"{rep.already_done} already present) in {rep.seconds:.1f}s"
           + ("" if rep.evaluated else "; no true scores (no evaluator)"))
-    if rep.skipped:
-        print(f"awam trace: SKIPPED {len(rep.skipped)} bad scene(s), listed in {rep.out}.skipped.jsonl:",
-              file=sys.stderr)
-        for file, reason in rep.skipped:
-            print(f"  {file}: {reason}", file=sys.stderr)
-        return 1
-    return 0
+    return rep.skips.report("awam trace")

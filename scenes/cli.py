@@ -209,13 +209,7 @@ def _score(args) -> int:
             print(f"{result['scenes']} scenes; scenarios: " + ", ".join(f"{k} {v}" for k, v in result["scenarios"].items()))
             print("commands: " + ", ".join(f"{k} {v}" for k, v in result["commands"].items()))
             _print_table(list(result["candidates"]), [result["candidates"][n] for n in result["candidates"]], COLUMNS)
-        if skips.items:
-            print(f"awam scenes score: SKIPPED {len(skips.items)} bad scene(s), listed in {skips.side_file}:",
-                  file=sys.stderr)
-            for file, reason in skips.items:
-                print(f"  {file}: {reason}", file=sys.stderr)
-            return 1
-        return 0
+        return skips.report("awam scenes score")
     scene = load_scene(target)
     trajectories, labels = _candidates(scene, args)
     result = evaluate(scene, trajectories)
