@@ -69,7 +69,7 @@ class TraceRunReport:
     evaluated: bool
     seconds: float
     skips: object = None
-    """calibration.skip_log.SkipLog of the run: `items` are the (file, reason) skipped with on_error='skip'."""
+    """scenes.skip_log.SkipLog of the run: `items` are the (file, reason) skipped with on_error='skip'."""
 
 
 def _evaluator():
@@ -89,7 +89,7 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
     A scene that cannot be read, planned or scored raises TraceError naming its file (on_error='stop'),
     or, with on_error='skip', is listed (file, reason) in `<out>.skipped.jsonl` and the report and the
     run goes on. `trust`: keyword arguments for load_bundle (trusted_keys, allow_unsigned, ...)."""
-    from calibration.skip_log import SkipLog
+    from scenes.skip_log import SkipLog
     from calibration.calibrate import bundle_identity
     from runtime.bundle import load_bundle
     from runtime.planner import Runtime

@@ -185,7 +185,7 @@ def _score(args) -> int:
         from scenes.progress import progress
         from scenes.summary import summarize
 
-        from calibration.skip_log import SkipLog
+        from scenes.skip_log import SkipLog
 
         names = [n.strip() for n in args.candidates.split(",") if n.strip()]
         paths = scene_paths(target)
