@@ -318,9 +318,9 @@ def test_float_exit_and_string_deadline_are_named_errors(runtime):
         runtime.plan(IMAGE, HISTORY, STRAIGHT, seed=0, deadline_ms="10")
 
 
-def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys):
-    """A head whose weights make NaN: the plan is refused, naming head@9, instead of returning NaN."""
-    rel = "graphs/head_9.onnx"
+def _nan_output(bundle, keys, name) -> None:
+    """Graph `name` multiplies its (first) output by NaN; re-hashed and re-signed with the trusted key."""
+    rel = f"graphs/{name}.onnx"
     model = onnx.load(os.path.join(bundle, rel), load_external_data=False)
     out = model.graph.output[0].name
     for node in model.graph.node:
@@ -328,16 +328,24 @@ def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys):
     model.graph.initializer.append(numpy_helper.from_array(np.array(np.nan, np.float32), "nan_scale"))
     model.graph.node.append(helper.make_node("Mul", [f"{out}_pre", "nan_scale"], [out]))
     onnx.save(model, os.path.join(bundle, rel))
-    resign(bundle, lambda d: d["graphs"]["head_9"].update(file_entry(bundle, rel)), keys / "a.key")
+    resign(bundle, lambda d: d["graphs"][name].update(file_entry(bundle, rel)), keys / "a.key")
+
+
+@pytest.mark.parametrize("graph, stage", [("head_9", "head@9"), ("segment_5_9", "segment@9"),
+                                          ("prologue", "prologue"), ("scorer_image", "scorer_image")])
+def test_non_finite_output_is_an_error_naming_the_stage(bundle, keys, graph, stage):
+    """A graph whose weights make NaN: the plan is refused naming the stage, instead of returning NaN."""
+    _nan_output(bundle, keys, graph)
     rt = Runtime(load_bundle(bundle, trusted_keys=[keys / "a.pub"]), intra_op_threads=1)
-    rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="fixed", exit=5)  # other exits still plan
-    with pytest.raises(PlanError, match="head@9"):
+    if stage not in ("prologue", "scorer_image"):
+        rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="fixed", exit=5)  # the exit before still plans
+    with pytest.raises(PlanError, match=f"stage '{stage}'"):
         rt.plan(IMAGE, HISTORY, STRAIGHT, seed=0, mode="trace")
 
 
 def test_plan_from_threads_equals_sequential(runtime):
     """Concurrent plans on one Runtime are serialised: every thread gets exactly its sequential result."""
-    seeds = list(range(12))
+    seeds = list(range(24))
     expected = {s: runtime.plan(IMAGE, HISTORY, STRAIGHT, seed=s, mode="trace").trajectory for s in seeds}
     got, errors = {}, []
 
@@ -348,7 +356,7 @@ def test_plan_from_threads_equals_sequential(runtime):
         except Exception as exc:  # noqa: BLE001 - collected and asserted below
             errors.append(exc)
 
-    threads = [threading.Thread(target=worker, args=(seeds[k::4],)) for k in range(4)]
+    threads = [threading.Thread(target=worker, args=(seeds[k::6],)) for k in range(6)]
     for t in threads:
         t.start()
     for t in threads:
