@@ -143,21 +143,21 @@ def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str,
     a = 100 * chosen.mean_score
     eta = "inf" if math.isinf(chosen.eta) else f"{chosen.eta:.4g}"
     within = [p for p in fixed if p.stat_ms(stat) <= budget_ms]
-    cv = "" if cross_validated is None else f" (cross-validated {cross_validated:.2f})"
+    cv = "" if cross_validated is None else f"; the chosen eta cross-validated: {cross_validated:.2f}"
     if not within:
-        text = (f"no fixed exit fits the {budget_ms:.1f} ms budget ({stat}); adaptive eta={eta} scores {a:.2f}{cv} "
-                f"at {chosen.stat_ms(stat):.1f} ms")
+        text = (f"no fixed exit fits the {budget_ms:.1f} ms budget ({stat}); adaptive eta={eta} scores {a:.2f} "
+                f"at {chosen.stat_ms(stat):.1f} ms" + (f" ({cv[2:]})" if cv else ""))
     else:
         best = max(within, key=lambda p: (p.mean_score, -p.stat_ms(stat)))
         b = 100 * best.mean_score
         if a > b + 1e-9:
             text = (f"adaptive eta={eta} beats every fixed exit within the {budget_ms:.1f} ms budget ({stat}): "
-                    f"{a:.2f}{cv} vs {best.name} {b:.2f} (+{a - b:.2f})")
+                    f"{a:.2f} vs {best.name} {b:.2f} (+{a - b:.2f}{cv})")
         elif a >= b - 1e-9:
             text = f"adaptive eta={eta} ties the best fixed exit within the {budget_ms:.1f} ms budget, {best.name} ({b:.2f})"
         else:
             text = (f"{best.name} beats the chosen eta={eta} within this {budget_ms:.1f} ms budget ({stat}): "
-                    f"{b:.2f} vs {a:.2f}{cv} ({a - b:+.2f})")
+                    f"{b:.2f} vs {a:.2f} ({a - b:+.2f}{cv})")
     const = references.get("constant velocity")
     if const is not None:
         top = max([a] + [100 * p.mean_score for p in within])

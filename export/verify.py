@@ -219,16 +219,15 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     fixture_frames = _fixture_frames(bundle)
 
     steps = ["graphs"] + [f"frame seed {f.seed}" for f in fixture_frames + fresh]
-    done = 0
+    from awam.progress import bar
+
+    pbar = None if progress_stream is None else bar(len(steps), "verify", progress_stream)
 
     def tick(label: str) -> None:
-        nonlocal done
-        if progress_stream is not None:
-            width = 30
-            filled = int(width * done / len(steps))
-            progress_stream.write(f"\rverify [{'#' * filled}{'-' * (width - filled)}] {done}/{len(steps)}  {label:<24}")
-            progress_stream.flush()
-        done += 1
+        """Show what runs next; the bar counts the steps finished before it."""
+        if pbar is not None:
+            pbar.set_postfix_str(label, refresh=False)
+            pbar.update(min(1, pbar.total - pbar.n) if label != steps[0] else 0)
 
     tick("graphs")
     cases_list = [_fixture_graph_cases(bundle)] + [graph_cases(graphs, cfg, f) for f in fresh]
@@ -247,9 +246,9 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
                 row = compare_plan(reference, ours, case, traj_tol_m, q_tol)
                 row.update({"frame": origin, "seed": frame.seed})
                 plan_rows.append(row)
-    if progress_stream is not None:
+    if pbar is not None:
         tick("done")
-        progress_stream.write("\n")
+        pbar.close()
     summary = {
         "graph_max_abs": max((r["max_abs"] for r in graph_rows), default=0.0),
         "trajectory_max_m": max((r["trajectory_max_m"] for r in plan_rows), default=0.0),

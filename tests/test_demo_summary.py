@@ -28,7 +28,7 @@ def test_a_fixed_exit_that_beats_the_chosen_eta_is_named():
     text = conclusion(_policy("a", "adaptive", 60.0, None, 0.65, 95.0), FIXED, 100.0, "mean",
                       {"constant velocity": 80.0}, cross_validated=63.5)
     assert text.startswith("fixed B9 beats the chosen eta=60 within this 100.0 ms budget")
-    assert "(cross-validated 63.50)" in text and "not above the constant-velocity baseline (80.00)" in text
+    assert "65.00 (-5.00; the chosen eta cross-validated: 63.50)" in text and "not above the constant-velocity baseline (80.00)" in text
 
 
 def test_no_fixed_exit_within_the_budget():
