@@ -19,7 +19,6 @@ each check also reports the minimum tolerance that would pass (the measured valu
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 

@@ -44,7 +44,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import onnx
 
 VARIANTS = ("fp16", "int8-dynamic", "int8-qdq")
