@@ -165,8 +165,8 @@ def run_composed(args) -> int:
     except (ValueError, BundleWriteError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
-    from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES
-    from export.streaming import composed_source_string, peak_rss_bytes, write_streaming_bundle
+    from export.streaming import (STREAMING_EXTERNAL_THRESHOLD_BYTES, composed_source_string, peak_rss_bytes,
+                                  write_streaming_bundle)
     from models.composed import ComposedSource
     from models.safetensors_loader import CheckpointError
 
@@ -184,7 +184,7 @@ def run_composed(args) -> int:
         for name in ("adapter", "vae", "text_table", "t5"):
             if getattr(args, name) is not None:
                 pieces[name] = getattr(args, name)
-        threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
+        threshold = STREAMING_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
             else int(args.external_threshold_mb * 2**20)
         summary = write_streaming_bundle(source, args.out, source_string=composed_source_string(pieces),
                                          dtype=args.dtype, text_table=table, eta=args.eta, plan_fixtures=args.fixtures > 0,

@@ -32,7 +32,7 @@ from export.bundle_writer import (END_TO_END_TOLERANCES, FIXTURE_SEED_BASE, FIXT
                                   write_manifest, write_plan_fixture, _progress)
 from export.graphs import (GraphSpec, HeadGraph, ImageEncoderGraph, PrologueGraph, ScorerImageGraph, ScorerTrajGraph,
                            SegmentGraph, head_name, segment_name)
-from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES, DEFAULT_OPSET, export_graph, file_sha256
+from export.onnx_export import DEFAULT_OPSET, export_graph, file_sha256
 from export.precision import DTYPES, END_TO_END_TOLERANCES_FP16, TOLERANCES_FP16, to_half
 from export.reference import frame_inputs, random_frame, text_context
 from export.text_table import CaptionTable, check_table, model_caption_table, write_table
@@ -40,6 +40,10 @@ from models.awam import AdaptiveWAM, build_component
 from models.composed import ComposedSource, meta_model
 
 BACKBONE_RESIDENT = ("patch_embedding", "text_embedding", "time_embedding", "time_projection", "head")
+STREAMING_EXTERNAL_THRESHOLD_BYTES = 256 * 2**20
+"""Graphs above this get external data in a streaming export: the checks of an inline graph (checker,
+shape inference, IO read-back) each hold another full copy of its weights (measured: +4.2 GiB peak for one
+655 MB fp32 real-width block inline), an external one's only the graph proto."""
 
 
 def peak_rss_bytes() -> int:
@@ -114,7 +118,7 @@ def _np(outputs: dict) -> dict:
 def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: str, dtype: str = "fp32",
                            text_table: CaptionTable | None = None,
                            eta: float = 90.0, plan_fixtures: bool = True, fixture_graphs=None,
-                           external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
+                           external: str = "auto", external_threshold_bytes: int = STREAMING_EXTERNAL_THRESHOLD_BYTES,
                            opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
     """Export the composed model to a bundle at `out_dir`, one segment in memory at a time.
 
