@@ -44,10 +44,15 @@ END_TO_END_TOLERANCES_FP16 = {"trajectory_m": 0.05, "q_points": 0.5}
 
 
 class HalfLinear(nn.Linear):
-    """nn.Linear with fp16 weight/bias: fp16 product, fp32 in and out."""
+    """nn.Linear with fp16 weight/bias: fp16 product, fp32 in and out.
+
+    The product runs on the 2-D view [tokens, in] so that the exporter emits Gemm(transB=1) on the stored
+    weight; on 3-D input it emits MatMul with a constant-folded transposed copy of every weight, which
+    costs one more copy of the segment's weights at export time."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.linear(x.to(self.weight.dtype), self.weight, self.bias).float()
+        flat = x.reshape(-1, x.shape[-1]).to(self.weight.dtype)
+        return F.linear(flat, self.weight, self.bias).reshape(*x.shape[:-1], self.out_features).float()
 
 
 class HalfAttention(WanAttention):
