@@ -46,7 +46,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     composed.add_argument("--model-config", metavar="JSON", help="model config file (AWAMConfig.to_json) instead "
                                                                  "of --preset")
     composed.add_argument("--dtype", choices=("fp32", "fp16"), default="fp32",
-                          help="weights and matmuls of the DiT blocks, text MLP and heads (default fp32)")
+                          help="weights and matmuls of the DiT blocks and text MLP (default fp32)")
     composed.add_argument("--fixture-graphs", metavar="A,B", default=None,
                           help="write per-graph fixtures only for these graphs (default: all)")
     composed.add_argument("--vae", metavar="FILE", help="Wan2.2_VAE.pth (presets with the wan2.2-vae encoder)")

@@ -11,10 +11,12 @@ the time embedding and modulation; flash attention keeps its softmax in fp32. We
 - every DiT `Attention` becomes `HalfAttention`: q, k, v in fp16 after the fp32 RMSNorm and RoPE, q k^T in
   fp16 (q pre-scaled by 1/sqrt(d), so the scores stay far below the fp16 range), softmax in fp32, the
   attention-weighted sum of v in fp16, output to fp32.
-What stays fp32: norms (LayerNorm, RMSNorm: the head's RMSNorm therefore runs in fp32, which is what the
-official ReCogDrive head does by upcasting, and what our fp32 export does too), modulation and gates,
-residual adds, the time embedding/projection (so e0 is fp32), RoPE tables, the patch embedding, the image
-encoder (the Wan2.2 VAE runs fp32 in the official code too) and the scorer (the small DINOv2 ViT).
+What stays fp32: norms (LayerNorm, RMSNorm), modulation and gates, residual adds, the time
+embedding/projection (so e0 is fp32), RoPE tables, the patch embedding, the image encoder (the Wan2.2 VAE
+runs fp32 in the official code too), the scorer (the small DINOv2 ViT) and the six trajectory heads: in
+fp16 a head's five unrolled DDIM steps drifted up to 0.12 m between onnxruntime and PyTorch on the same
+fp16 weights (352x640 real-width run), against 2e-5 m in fp32, for 35 M parameters each (the backbone
+is 5 B). With fp32 heads the official head's fp32 RMSNorm upcast is moot (ours computes in fp32 as is).
 Graph IO stays fp32, so an fp16 bundle has the same IO contract as an fp32 one.
 """
 from __future__ import annotations
@@ -29,18 +31,20 @@ DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
 
 TOLERANCES_FP16 = {
     "image_encoder": {"atol": 1e-4, "rtol": 1e-4},
-    "prologue": {"atol": 2e-3, "rtol": 2e-3},
-    "segment": {"atol": 5e-2, "rtol": 2e-2},
-    "head": {"atol": 5e-2, "rtol": 1e-2},
+    "prologue": {"atol": 5e-3, "rtol": 1e-2},
+    "segment": {"atol": 1e-2, "rtol": 1e-2},
+    "head": {"atol": 2e-3, "rtol": 1e-4},
     "scorer_image": {"atol": 1e-4, "rtol": 1e-4},
     "scorer_traj": {"atol": 1e-5, "rtol": 1e-4},
 }
 """Per graph kind, onnxruntime fp16 graph vs the PyTorch fp16 module (same arithmetic, different rounding
 order: onnxruntime's CPU provider runs most fp16 ops as fp32 kernels between inserted Casts, PyTorch's
-fp16 GEMM rounds differently). Graphs left in fp32 keep the fp32 tolerances. Measured on the 2-block
-real-width config (tests/test_composed_export.py) and the 352x640 real-width run (notes)."""
+fp16 GEMM rounds differently). The graphs left in fp32 (image encoder, heads, scorer) keep the fp32
+tolerances. Measured on the 352x640 real-width run (notes): prologue context 9.8e-4, segments 1.5e-4 max
+abs; the fp16 heads (tried first) drifted 0.12 m from their own fp16 PyTorch run through five DDIM steps,
+hence fp32 heads."""
 
-END_TO_END_TOLERANCES_FP16 = {"trajectory_m": 0.05, "q_points": 0.5}
+END_TO_END_TOLERANCES_FP16 = {"trajectory_m": 0.02, "q_points": 0.2}
 
 
 class HalfLinear(nn.Linear):
@@ -88,5 +92,5 @@ def to_half(module: nn.Module) -> nn.Module:
 
 
 def half_targets(model) -> list[nn.Module]:
-    """The parts of an AdaptiveWAM that --dtype fp16 converts: DiT blocks, the text MLP, the heads."""
-    return [*model.backbone.blocks, model.backbone.text_embedding, *model.heads]
+    """The parts of an AdaptiveWAM that --dtype fp16 converts: the DiT blocks and the text MLP."""
+    return [*model.backbone.blocks, model.backbone.text_embedding]

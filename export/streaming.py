@@ -33,7 +33,7 @@ from export.bundle_writer import (END_TO_END_TOLERANCES, FIXTURE_SEED_BASE, FIXT
 from export.graphs import (GraphSpec, HeadGraph, ImageEncoderGraph, PrologueGraph, ScorerImageGraph, ScorerTrajGraph,
                            SegmentGraph, head_name, segment_name)
 from export.onnx_export import DEFAULT_OPSET, export_graph, file_sha256
-from export.precision import DTYPES, END_TO_END_TOLERANCES_FP16, TOLERANCES_FP16, to_half
+from export.precision import DTYPES, END_TO_END_TOLERANCES_FP16, TOLERANCES_FP16, half_targets, to_half
 from export.reference import frame_inputs, random_frame, text_context
 from export.text_table import CaptionTable, check_table, model_caption_table, write_table
 from models.awam import AdaptiveWAM, build_component
@@ -71,11 +71,8 @@ def streaming_model(source: ComposedSource, dtype: str = "fp32") -> AdaptiveWAM:
         if getattr(model, name) is not None and any(True for _ in getattr(model, name).buffers()):
             setattr(model, name, build_component(cfg, name))
     if dtype == "fp16":
-        to_half(model.backbone.text_embedding)
-        for head in model.heads:
-            to_half(head)
-        for block in model.backbone.blocks:
-            to_half(block)
+        for part in half_targets(model):
+            to_half(part)
     for name in ("image_encoder", "text_encoder", "heads", "scorer"):
         if getattr(model, name) is not None:
             source.load_module(getattr(model, name), f"{name}.")
@@ -165,6 +162,7 @@ def write_streaming_bundle(source: ComposedSource, out_dir, *, source_string: st
     latent = export(GraphSpec("image_encoder", "image_encoder", ImageEncoderGraph(model)),
                     {"image": x["backbone_image"]})["latent"]
     model.image_encoder.to_empty(device="meta")  # the VAE (0.7 B values with its decoder) is not needed again
+    source.release_vae()
     prologue = export(GraphSpec("prologue", "prologue", PrologueGraph(model)),
                       {"latent": latent, "video_noise": x["video_noise"],
                        "text_context": text_context(text_table, x["caption"], cfg.text.n_tokens)})

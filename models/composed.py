@@ -133,6 +133,10 @@ class ComposedSource:
         self.external = sorted({k.split(".")[0] for k in set(expected) - covered})
         """Top-level components no piece provides (e.g. the VAE when --vae is not given)."""
 
+    def release_vae(self) -> None:
+        """Drop the VAE state dict (memory-mapped) once its graph is exported."""
+        self._vae = {}
+
     def close(self) -> None:
         self.dit.close()
         self._planner, self._vae = None, {}
