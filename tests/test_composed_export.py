@@ -182,7 +182,9 @@ def test_streaming_export_of_real_width_two_blocks_matches_pytorch(tmp_path):
     summary = write_streaming_bundle(source, tmp_path / "B", source_string="test", dtype="fp32",
                                      external_threshold_bytes=256 * 2**20, progress_stream=None)
     segment = {r.name: r for r in summary.graphs}["segment_0_1"]
-    assert segment.parameters >= 163_656_704  # one full real-width block (plus the RoPE tables)
+    # one real-width block (163,656,704 values) stored as initializers, up to the exporter folding a few
+    # vector-sized parameters into Constant nodes and adding the RoPE tables
+    assert abs(segment.parameters - 163_656_704) < 1e-3 * 163_656_704
     assert (tmp_path / "B" / "graphs" / "segment_0_1.onnx.data").is_file()
     report = check_bundle_fixtures(str(tmp_path / "B"))
     assert report["ok"], report
