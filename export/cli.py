@@ -47,7 +47,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     composed.add_argument("--model-config", metavar="JSON", help="model config file (AWAMConfig.to_json) instead "
                                                                  "of --preset")
     composed.add_argument("--dtype", choices=("fp32", "fp16"), default="fp32",
-                          help="weights and matmuls of the DiT blocks, text MLP and heads (default fp32)")
+                          help="weights and matmuls of the DiT blocks and text MLP (default fp32)")
     composed.add_argument("--fixture-graphs", metavar="A,B", default=None,
                           help="write per-graph fixtures only for these graphs (default: all)")
     composed.add_argument("--vae", metavar="FILE", help="Wan2.2_VAE.pth (presets with the wan2.2-vae encoder)")
@@ -178,8 +178,8 @@ def run_composed(args) -> int:
     except (ValueError, BundleWriteError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2
-    from export.onnx_export import DEFAULT_EXTERNAL_THRESHOLD_BYTES
-    from export.streaming import composed_source_string, peak_rss_bytes, write_streaming_bundle
+    from export.streaming import (STREAMING_EXTERNAL_THRESHOLD_BYTES, composed_source_string, peak_rss_bytes,
+                                  write_streaming_bundle)
     from models.composed import ComposedSource
     from models.safetensors_loader import CheckpointError
 
@@ -197,7 +197,7 @@ def run_composed(args) -> int:
         for name in ("adapter", "vae", "text_table", "t5"):
             if getattr(args, name) is not None:
                 pieces[name] = getattr(args, name)
-        threshold = DEFAULT_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
+        threshold = STREAMING_EXTERNAL_THRESHOLD_BYTES if args.external_threshold_mb is None \
             else int(args.external_threshold_mb * 2**20)
         summary = write_streaming_bundle(source, args.out, source_string=composed_source_string(pieces),
                                          dtype=args.dtype, text_table=table, eta=args.eta, plan_fixtures=args.fixtures > 0,
