@@ -186,7 +186,7 @@ def test_streaming_export_of_real_width_two_blocks_matches_pytorch(tmp_path):
     # vector-sized parameters into Constant nodes and adding the RoPE tables
     assert abs(segment.parameters - 163_656_704) < 1e-3 * 163_656_704
     assert (tmp_path / "B" / "graphs" / "segment_0_1.onnx.data").is_file()
-    report = check_bundle_fixtures(str(tmp_path / "B"))
+    report = check_bundle_fixtures(str(tmp_path / "B"), trust={"allow_unsigned": True})
     assert report["ok"], report
     assert {r["graph"] for r in report["graphs"]} >= {"segment_0_1", "segment_1_2", "head_1", "head_2"}
     assert [p["mode"] for p in report["plans"]] == ["trace", "full"]
@@ -228,7 +228,7 @@ def test_fp16_export_keeps_softmax_norms_and_io_in_fp32_and_replays_its_fixtures
     for node in model.graph.node:
         if node.op_type in ("Softmax", "ReduceMean", "LayerNormalization", "Pow", "Sqrt"):
             assert types.get(node.input[0]) == onnx.TensorProto.FLOAT, (node.op_type, node.name)
-    report = check_bundle_fixtures(str(tmp_path / "B"))
+    report = check_bundle_fixtures(str(tmp_path / "B"), trust={"allow_unsigned": True})
     assert report["ok"], report
 
 
@@ -256,7 +256,7 @@ def test_vae_pth_is_checked_by_key_and_exports_with_a_precomputed_text_table(tmp
     table = load_table_file(paths.pop("text_table"))
     source = ComposedSource(cfg, **paths)
     write_streaming_bundle(source, tmp_path / "B", source_string="test", text_table=table, progress_stream=None)
-    report = check_bundle_fixtures(str(tmp_path / "B"))
+    report = check_bundle_fixtures(str(tmp_path / "B"), trust={"allow_unsigned": True})
     assert report["ok"], report
 
     state = torch.load(paths["vae"], weights_only=True)
