@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("models.train_cli", "train the default model on generated scenes"),
     "demo": ("calibration.demo", "the main job: export, verify, trace, calibrate, plan the fixture scenes"),
     "inspect": ("models.inspect_cli", "parameter counts and state-dict tables of a preset or checkpoint"),
+    "imagine": ("models.imagine_cli", "imagine a scene's future frames (bundle --with-video or checkpoint)"),
 }
 
 

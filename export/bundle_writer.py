@@ -39,6 +39,9 @@ TOLERANCES = {
     "head": {"atol": 2e-3, "rtol": 1e-4},
     "scorer_image": {"atol": 1e-4, "rtol": 1e-4},
     "scorer_traj": {"atol": 1e-5, "rtol": 1e-4},
+    "video_prologue": {"atol": 1e-4, "rtol": 1e-4},
+    "video_head": {"atol": 1e-4, "rtol": 1e-4},
+    "image_decoder": {"atol": 1e-4, "rtol": 1e-4},
 }
 """Per-graph-kind parity tolerances written to the manifest (|ort - torch| <= atol + rtol * |torch|).
 
@@ -142,13 +145,13 @@ def _progress(stream, done: int, total: int, label: str, start: float) -> None:
 
 def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
                  external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
-                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr) -> BundleSummary:
+                 opset: int = DEFAULT_OPSET, progress_stream=sys.stderr, with_video: bool = False) -> BundleSummary:
     """Export `model` (an AdaptiveWAM) to a bundle at `out_dir` and return what was written.
 
     source: the manifest's model.source ('checkpoint <sha256>' or 'random-init:PRESET:SEED').
     eta: the default threshold (provenance 'default'). fixture_frames: K seeded frames for the end-to-end
     fixtures (0 records per-graph fixtures only). external: 'auto' (external data above the threshold),
-    'always' or 'never'.
+    'always' or 'never'. with_video: add the video graphs and the manifest's `video` block (docs/bundle.md).
     """
     start = time.monotonic()
     out_dir = Path(out_dir)
@@ -159,7 +162,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     prepare_out_dir(out_dir)
     root = out_dir.resolve()
     cfg = model.cfg
-    graphs = build_graphs(model)
+    graphs = build_graphs(model, with_video=with_video)
     frames = [random_frame(cfg, FIXTURE_SEED_BASE + k) for k in range(max(fixture_frames, 1))]
     cases = graph_cases(graphs, cfg, frames[0])
     e2e = plan_cases(cfg.exits, eta) if fixture_frames else []
@@ -210,6 +213,8 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
         "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
         "latency_profile": None,
     }
+    if with_video:
+        manifest["video"] = video_block(cfg)
     manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     summary.manifest_sha256 = manifest["manifest_sha256"]
@@ -242,6 +247,17 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     _progress(progress_stream, total, total, "done", start)
     summary.seconds = time.monotonic() - start
     return summary
+
+
+def video_block(cfg) -> dict:
+    """The manifest's `video` block: the sampler the runtime runs with the video graphs."""
+    from models.flow_matching import sampling_schedule
+    from models.imagine import DEFAULT_GUIDANCE
+
+    timesteps, sigmas = sampling_schedule(cfg.noise)
+    return {"solver": "euler", "guidance": DEFAULT_GUIDANCE, "timesteps": [int(t) for t in timesteps],
+            "sigmas": [float(v) for v in sigmas], "uncond_text_context": "zeros",
+            "future_frames_s": [2.0, 4.0]}
 
 
 def write_plan_fixture(path: Path, frame: Frame, result) -> None:

@@ -38,6 +38,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="default Q threshold in points, provenance 'default' (default: 90)")
     parser.add_argument("--fixtures", type=int, default=2, metavar="K",
                         help="seeded frames for end-to-end fixtures, every mode each (default: 2)")
+    parser.add_argument("--with-video", action="store_true",
+                        help="also export the video-generation graphs (video prologue, video head, image decoder)")
     parser.add_argument("--external-data", choices=("auto", "always", "never"), default="auto",
                         help="ONNX external data: above --external-threshold-mb (auto), for every graph, "
                              "or never (default: auto)")
@@ -84,7 +86,8 @@ def run(args) -> int:
         else int(args.external_threshold_mb * 2**20)
     try:
         summary = write_bundle(model, args.out, source=source, eta=args.eta, fixture_frames=args.fixtures,
-                               external=args.external_data, external_threshold_bytes=threshold)
+                               external=args.external_data, external_threshold_bytes=threshold,
+                               with_video=args.with_video)
     except (BundleWriteError, ValueError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2

@@ -155,6 +155,49 @@ class ScorerTrajGraph(nn.Module):
         return self.scorer.components(image_feature, trajectories)
 
 
+class VideoPrologueGraph(nn.Module):
+    """--with-video. latent [1, z, 1, h, w], video_latent [z, F-1, h, w] (the noisy future frames),
+    text_context [1, n, text_dim], timestep f32 [1] (the sampler step's integer t) -> hidden [1, L, D],
+    e0 [2, 6, D], context [1, text_len, D] (as the prologue, with rows for t = 0 and t = timestep) and the
+    time embedding rows e [2, D] the video head reads. The sinusoid runs in the graph (fp32 ops only)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        self.backbone = model.backbone
+
+    def forward(self, latent, video_latent, text_context, timestep):
+        hidden, _ = self.backbone.patchify(torch.cat([latent, video_latent[None]], dim=2))
+        e, e0 = self.backbone.time_rows(timestep)
+        return hidden, e0, self.backbone.embed_text(text_context), e
+
+
+class VideoHeadGraph(nn.Module):
+    """--with-video. hidden [1, L, D] after the last block, e [2, D] -> velocity [1, z, F, h, w]
+    (head + unpatchify; the first latent frame's velocity is computed and ignored, as in Wan)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        self.backbone = model.backbone
+        self.grid = token_grid(model.cfg)
+
+    def forward(self, hidden, e):
+        return self.backbone.video_head(hidden, e, self.grid[1] * self.grid[2], self.grid)
+
+
+class ImageDecoderGraph(nn.Module):
+    """--with-video. normalised latent [1, z, 1, h, w] -> image [1, 3, 1, Hc, Wc] in about [-1, 1]
+    (unclamped; the runtime clamps)."""
+
+    def __init__(self, model: AdaptiveWAM):
+        super().__init__()
+        if model.image_encoder is None:
+            raise ValueError(f"preset '{model.cfg.name}': {model.image_encoder_missing}")
+        self.image_encoder = model.image_encoder
+
+    def forward(self, latent):
+        return self.image_encoder.decode(latent)
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     """One graph of a bundle: its name, kind (a GRAPH_IO key) and the wrapper that computes it."""
@@ -184,9 +227,10 @@ class GraphSpec:
         return dict(zip(self.output_names, out))
 
 
-def build_graphs(model: AdaptiveWAM) -> list[GraphSpec]:
+def build_graphs(model: AdaptiveWAM, with_video: bool = False) -> list[GraphSpec]:
     """Every graph of the bundle for `model`, in run order: text, image encoder, prologue, scorer image,
-    then per exit its segment and head, then the trajectory scorer. The model is put in eval mode."""
+    then per exit its segment and head, then the trajectory scorer; with_video adds the video prologue, the
+    video head and the image decoder. The model is put in eval mode."""
     model = model.eval()
     cfg = model.cfg
     graphs = []
@@ -202,6 +246,10 @@ def build_graphs(model: AdaptiveWAM) -> list[GraphSpec]:
         graphs.append(GraphSpec(head_name(exit_block), "head", HeadGraph(model, exit_block)))
         previous = exit_block
     graphs.append(GraphSpec("scorer_traj", "scorer_traj", ScorerTrajGraph(model)))
+    if with_video:
+        graphs += [GraphSpec("video_prologue", "video_prologue", VideoPrologueGraph(model)),
+                   GraphSpec("video_head", "video_head", VideoHeadGraph(model)),
+                   GraphSpec("image_decoder", "image_decoder", ImageDecoderGraph(model))]
     for spec in graphs:
         spec.module.eval()
     return graphs

@@ -162,6 +162,20 @@ def graph_cases(graphs, cfg, frame: Frame) -> dict[str, tuple[dict[str, np.ndarr
         trajectories.append(trajectory[0])
         previous = exit_block
     run("scorer_traj", {"image_feature": feature, "trajectories": np.stack(trajectories)})
+    if "video_prologue" in specs:  # the first sampler step on the plan's noise, through all segments
+        from models.flow_matching import sampling_schedule
+
+        timestep = np.array([float(sampling_schedule(cfg.noise)[0][0])], dtype=np.float32)
+        video = run("video_prologue", {"latent": latent, "video_latent": x["video_noise"],
+                                       "text_context": text_context, "timestep": timestep})
+        hidden, previous = video["hidden"], 0
+        for exit_block in cfg.exits:
+            segment = specs[f"segment_{previous}_{exit_block}"]
+            hidden = segment({k: torch.from_numpy(v) for k, v in (("hidden", hidden), ("e0", video["e0"]),
+                                                                    ("context", video["context"]))})
+            hidden, previous = hidden["hidden_out"].numpy().copy(), exit_block
+        run("video_head", {"hidden": hidden, "e": video["e"]})
+        run("image_decoder", {"latent": latent})
     return cases
 
 

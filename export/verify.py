@@ -213,7 +213,7 @@ def verify_bundle(bundle_dir, model, source: str, *, seeds: int = 2, etas=None,
     if json.loads(json.dumps(model.cfg.to_dict())) != manifest["model"]["config"]:
         raise VerifyError(f"{bundle.root}/manifest.json: model.config differs from the config of {source}; "
                           "verify compares a bundle with the model it was exported from")
-    graphs = build_graphs(model)
+    graphs = build_graphs(model, with_video="video" in manifest)
     cfg = model.cfg
     fresh = [random_frame(cfg, FRESH_SEED_BASE + i) for i in range(seeds)]
     fixture_frames = _fixture_frames(bundle)

@@ -89,8 +89,9 @@ class WanBlock(nn.Module):
         self.modulation = nn.Parameter(torch.randn(1, 6, dim) / dim**0.5)
 
     def forward(self, x, e0, n_first, context, cos, sin):
-        """x [B, L, D] fp32, e0 [2, 6, D], context [B, text_len, D], cos/sin [L, d/2] -> x [B, L, D]."""
-        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(1)
+        """x [B, L, D] fp32, e0 [2, 6, D] (or per sample [2, B, 1, 6, D]), context [B, text_len, D],
+        cos/sin [L, d/2] -> x [B, L, D]."""
+        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(-2)
         h = modulate(self.norm1(x), shift_sa, scale_sa, n_first)
         x = x + gate(self.self_attn(h, h, cos, sin), gate_sa, n_first)
         x = x + self.cross_attn(self.norm3(x), context)
@@ -109,7 +110,7 @@ class VideoHead(nn.Module):
 
     def forward(self, x: torch.Tensor, e: torch.Tensor, n_first: int) -> torch.Tensor:
         """x [B, L, D], e [2, D] -> [B, L, 192] (channels ordered (pt, ph, pw, c), c fastest)."""
-        shift, scale = (self.modulation + e[:, None, :]).unbind(1)  # each [2, D]
+        shift, scale = (self.modulation + e.unsqueeze(-2)).unbind(-2)  # each [2, D] (or [2, B, 1, D])
         return self.head(modulate(self.norm(x), shift, scale, n_first))
 
 
@@ -153,6 +154,16 @@ class WanBackbone(nn.Module):
         t = torch.stack([torch.zeros_like(timestep), timestep])
         e = self.time_embedding(sinusoidal_embedding(t, self.cfg.freq_dim))
         return e, self.time_projection(e).unflatten(1, (6, self.cfg.dim))
+
+    def time_rows_per_sample(self, timesteps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training form of `time_rows` with one timestep per batch row: timesteps [B] ->
+        e [2, B, 1, D], e0 [2, B, 1, 6, D] (row 0: t = 0, row 1: t = timesteps[b]); the blocks and the head
+        broadcast these over the tokens exactly as the [2, D] / [2, 6, D] rows."""
+        timesteps = timesteps.to(device=self.patch_embedding.weight.device, dtype=torch.float32).reshape(-1)
+        t = torch.stack([torch.zeros_like(timesteps), timesteps])  # [2, B]
+        e = self.time_embedding(sinusoidal_embedding(t, self.cfg.freq_dim))  # [2, B, D]
+        e0 = self.time_projection(e).unflatten(-1, (6, self.cfg.dim))  # [2, B, 6, D]
+        return e[:, :, None], e0[:, :, None]
 
     def embed_text(self, context: torch.Tensor) -> torch.Tensor:
         """Text-encoder output [B, n, text_dim], n <= text_len -> [B, text_len, D] (zero rows added first)."""
@@ -198,14 +209,16 @@ class WanBackbone(nn.Module):
 
     def forward(self, latent: torch.Tensor, timestep, context: torch.Tensor,
                 n_first: int | None = None) -> torch.Tensor:
-        """Velocity for latent [B, C, F, H, W] at `timestep`, text context [B, n, text_dim], all blocks.
+        """Velocity for latent [B, C, F, H, W] at `timestep` (a number, or a tensor [B] of one timestep per
+        sample), text context [B, n, text_dim], all blocks.
 
         n_first: tokens with t = 0; default one latent frame (image-to-video), 0 gives text-to-video.
         """
         x, grid = self.patchify(latent)
         if n_first is None:
             n_first = grid[1] * grid[2]
-        e, e0 = self.time_rows(timestep)
+        per_sample = isinstance(timestep, torch.Tensor) and timestep.numel() > 1
+        e, e0 = self.time_rows_per_sample(timestep) if per_sample else self.time_rows(timestep)
         cos, sin = self.rope(grid)
         x = self.run_blocks(x, 0, len(self.blocks), e0, n_first, self.embed_text(context), cos, sin)
         return self.video_head(x, e, n_first, grid)

@@ -18,6 +18,11 @@ example:
   awam scenes generate --n 1500 --split train --seed 0 --out /tmp/awam_train --workers 2
   awam scenes generate --n 300 --split val --seed 0 --out /tmp/awam_val --workers 2
   awam train --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/tiny.safetensors --steps 3000
+
+world-model pre-training (resumable: run the same command again after a kill):
+  awam train --stage autoencoder --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/ae.safetensors
+  awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val \
+      --out /tmp/world.safetensors
 """
 
 
@@ -27,9 +32,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
-    parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates (default: 3000)")
-    parser.add_argument("--batch", type=int, default=64, help="actor batch (default: 64)")
-    parser.add_argument("--lr", type=float, default=5e-4, help="peak head learning rate (default: 5e-4)")
+    parser.add_argument("--stage", choices=("heads", "autoencoder", "video"), default="heads",
+                        help="heads: the head/scorer recipe on the frozen base (default); autoencoder / video: "
+                             "world-model pre-training (models/stage_cli.py)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="updates (default: heads 3000, autoencoder 3000, video 2000)")
+    parser.add_argument("--batch", type=int, default=None, help="batch (default: heads 64, autoencoder 32, video 32)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="peak learning rate (default: heads 5e-4, autoencoder 2e-3, video 5e-4)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     parser.add_argument("--max-scenes", type=int, default=None, metavar="N", help="use the first N training scenes")
     parser.add_argument("--max-val", type=int, default=None, metavar="N", help="use the first N validation scenes")
@@ -41,6 +51,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
+    parser.add_argument("--init", metavar="CKPT", default=None,
+                        help="--stage video: the autoencoder stage's checkpoint to start from")
+    parser.add_argument("--save-every", type=int, default=50, metavar="N",
+                        help="autoencoder / video: write the resume point <out>.state.pt every N steps (default: 50)")
+    parser.add_argument("--stop-after", type=int, default=None, metavar="N",
+                        help="autoencoder / video: stop after N total steps (resume later with the same command)")
+    parser.add_argument("--imagine-val", type=int, default=50, metavar="N",
+                        help="--stage video: val scenes imagined for the PSNR at the end (default: 50)")
 
 
 def _check(args) -> None:
@@ -70,6 +88,18 @@ def _load(directory: str, limit: int | None, label: str):
 
 
 def run(args) -> int:
+    from models.stage_cli import apply_defaults, run_stage
+
+    apply_defaults(args)
+    try:
+        _check(args)
+        if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
+            raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
+    except ValueError as exc:
+        print(f"awam train: {exc}", file=sys.stderr)
+        return 2
+    if args.stage != "heads":
+        return run_stage(args)
     try:
         _check(args)
     except ValueError as exc:

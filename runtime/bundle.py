@@ -257,7 +257,7 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
         raise BundleError(f"{MANIFEST}: manifest_sha256 {data['manifest_sha256']} does not match its content "
                           f"({digest}); the manifest was edited without re-signing")
     exits = tuple(data["exits"])
-    kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"])
+    kinds = manifest_schema.expected_graphs(list(exits), data["text"]["graph"], video="video" in data)
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
     return Bundle(root=root, manifest=_freeze(copy.deepcopy(data)), manifest_sha256=digest, exits=exits,

@@ -28,7 +28,13 @@ GRAPH_IO = {
     "head": (("hidden", "ego_status", "history", "noise_init", "noise_steps"), ("trajectory",)),
     "scorer_image": (("image",), ("image_feature",)),
     "scorer_traj": (("image_feature", "trajectories"), ("components",)),
+    # --with-video (manifest "video" block): the sampler's prologue, velocity head and frame decoder.
+    "video_prologue": (("latent", "video_latent", "text_context", "timestep"), ("hidden", "e0", "context", "e")),
+    "video_head": (("hidden", "e"), ("velocity",)),
+    "image_decoder": (("latent",), ("image",)),
 }
+VIDEO_GRAPHS = ("video_prologue", "video_head", "image_decoder")
+"""Graph names (= kinds) a bundle with a manifest `video` block has in addition."""
 
 
 def segment_name(previous_exit: int, exit_block: int) -> str:
@@ -39,9 +45,11 @@ def head_name(exit_block: int) -> str:
     return f"head_{exit_block}"
 
 
-def expected_graphs(exits: list[int], text_graph: str | None) -> dict[str, str]:
-    """Graph name -> kind for a bundle with these exits (and a text graph when the manifest names one)."""
-    names = {"image_encoder": "image_encoder", "prologue": "prologue",
+def expected_graphs(exits: list[int], text_graph: str | None, video: bool = False) -> dict[str, str]:
+    """Graph name -> kind for a bundle with these exits (and a text graph when the manifest names one, and
+    the video graphs when it has a `video` block)."""
+    names = {name: name for name in VIDEO_GRAPHS} if video else {}
+    names |= {"image_encoder": "image_encoder", "prologue": "prologue",
              "scorer_image": "scorer_image", "scorer_traj": "scorer_traj"}
     if text_graph is not None:
         names[text_graph] = "text_encoder"
@@ -281,9 +289,12 @@ def check_manifest(data: dict) -> list[str]:
     c.get(data, "noise_policy", dict, "")
     c.get(data, "latency_profile", dict, "", nullable=True)
 
+    video_block = c.get(data, "video", dict, "", optional=True)
+    if video_block is not None:
+        _check_video(c, video_block)
     graphs = c.get(data, "graphs", dict, "") or {}
     if exits_ok and "graphs" in data:
-        expected = expected_graphs(exits, text_graph)
+        expected = expected_graphs(exits, text_graph, video="video" in data)
         for name in sorted(set(expected) - set(graphs)):
             c.fail(f"graphs.{name}", "missing (implied by the exits)")
         for name in sorted(set(graphs) - set(expected)):
@@ -311,3 +322,21 @@ def check_manifest(data: dict) -> list[str]:
                     if c.get(tol, key, float, f"{here}.tolerance") is not None:
                         _check_number(c, tol[key], f"{here}.tolerance.{key}", low=0)
     return c.problems
+
+
+def _check_video(c: _Checker, video: dict) -> None:
+    """The `video` block: solver 'euler', S integer timesteps (non-increasing, in [0, 1000]), S + 1 sigmas
+    (non-increasing, in [0, 1], the last 0), a finite guidance scale."""
+    solver = c.get(video, "solver", str, "video")
+    if solver is not None and solver != "euler":
+        c.fail("video.solver", f"only 'euler' is supported, got {solver!r}")
+    timesteps = c.get(video, "timesteps", list, "video") or []
+    sigmas = c.get(video, "sigmas", list, "video") or []
+    if c.get(video, "guidance", float, "video") is not None:
+        _check_number(c, video["guidance"], "video.guidance", low=0)
+    if not timesteps or not all(_is(t, int) and 0 <= t <= 1000 for t in timesteps) \
+            or any(a < b for a, b in zip(timesteps, timesteps[1:])):
+        c.fail("video.timesteps", "expected a non-empty non-increasing list of integers in [0, 1000]")
+    if len(sigmas) != len(timesteps) + 1 or not all(_is(v, float) and 0 <= v <= 1 for v in sigmas) \
+            or any(a < b for a, b in zip(sigmas, sigmas[1:])) or (sigmas and sigmas[-1] != 0):
+        c.fail("video.sigmas", f"expected {len(timesteps) + 1} non-increasing numbers in [0, 1] ending in 0")

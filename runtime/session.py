@@ -11,7 +11,9 @@ Store keys: frame inputs `token_ids`, `backbone_image`, `scorer_image`, `video_n
 `context`, `image_feature`; the hidden state ping-pongs between `hidden#0` and `hidden#1` (the prologue
 writes #0, segment k reads #(k % 2) and writes #((k + 1) % 2), head k reads what segment k wrote);
 results `trajectory@<exit>` [1, 8, 3] and `components@<exit>` [1, 6] (the scorer is bound with N = 1,
-reading the head's trajectory buffer directly).
+reading the head's trajectory buffer directly). Bundles with video graphs add `video_latent`, `timestep`,
+`e`, `velocity` (the video head reads the hidden state the last segment wrote), `decoder_latent` and
+`decoded_image` (runtime/video.py).
 """
 from __future__ import annotations
 
@@ -75,6 +77,16 @@ def stage_table(bundle: Bundle) -> dict[str, Stage]:
             Stage(f"scorer_traj@{b}", "scorer_traj",
                   (("image_feature", "image_feature"), ("trajectories", f"trajectory@{b}")),
                   (("components", f"components@{b}"),)),
+        ]
+    if "video_prologue" in bundle.graphs:  # --with-video: the sampler reuses hidden#*, e0 and context
+        stages += [
+            Stage("video_prologue", "video_prologue",
+                  (("latent", "latent"), ("video_latent", "video_latent"), ("text_context", "text_context"),
+                   ("timestep", "timestep")),
+                  (("hidden", hidden_key(0)), ("e0", "e0"), ("context", "context"), ("e", "e"))),
+            Stage("video_head", "video_head", (("hidden", hidden_key(len(bundle.exits))), ("e", "e")),
+                  (("velocity", "velocity"),)),
+            Stage("image_decoder", "image_decoder", (("latent", "decoder_latent"),), (("image", "decoded_image"),)),
         ]
     return {s.key: s for s in stages}
 

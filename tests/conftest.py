@@ -13,12 +13,12 @@ TINY_SOURCE = "random-init:tiny:0"
 
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory) -> Path:
-    """`awam export --config tiny --random-init --seed 0` (one fixture frame) through the real CLI.
+    """`awam export --config tiny --random-init --seed 0 --with-video` (one fixture frame) through the real CLI.
 
     Read-only: a test that edits a bundle copies it first (shutil.copytree)."""
     out = tmp_path_factory.mktemp("tiny_bundle") / "B"
     proc = subprocess.run([sys.executable, "-m", "awam", "export", "--config", "tiny", "--random-init", "--seed", "0",
-                           "--out", str(out), "--fixtures", "1"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
+                           "--out", str(out), "--fixtures", "1", "--with-video"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return out
 
