@@ -33,6 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", action="store_true",
                         help="measure the per-stage latency profile and store it in the bundle instead")
     parser.add_argument("--scenes", default=None, help="scenes for --profile (default: the committed fixtures)")
+    parser.add_argument("--video", action="store_true",
+                        help="also time video generation (40 steps x 2 passes) against planning (--with-video bundle)")
 
 
 def _stats(samples_ms) -> dict:
@@ -116,11 +118,21 @@ def _bench(args) -> int:
     print(f"\n  runtime median per-stage times ({trace['mode']} mode)")
     for name, ms in medians.items():
         print(f"  {name:<18} {ms:>8.2f} ms")
+    video = None
+    if args.video:  # planning vs video generation in this runtime (bench/video.py)
+        if "video" not in bundle.manifest:
+            raise ValueError(f"{args.bundle}: --video needs a bundle exported with --with-video")
+        from bench.video import format_row, planning_vs_video
+
+        print("bench: video generation x 1 frame (+1 warm-up)", file=sys.stderr)
+        video = planning_vs_video(args.bundle, frames=1, warmup=1, threads=args.threads)
+        print(f"\n  {format_row(video)}")
     if args.json_out:
         out = [{k: v for k, v in r.items() if k != "stages"} | {"stage_medians_ms": _stage_medians(r["stages"])}
                for r in results]
         Path(args.json_out).write_text(json.dumps({"bundle": args.bundle, "threads": args.threads,
-                                                   "frames": args.frames, "results": out}, indent=1) + "\n")
+                                                   "frames": args.frames, "results": out, "video": video},
+                                                  indent=1) + "\n")
     return 0
 
 

@@ -139,9 +139,10 @@ def evaluate(encoder, frames_uint8: np.ndarray, chunk: int = 128) -> dict:
 
 
 def train_autoencoder(model, frames_uint8: np.ndarray, cfg: AutoencoderConfig, *, state_file=None,
-                      save_every: int = 100, stop_after: int | None = None, show_progress: bool = True):
-    """Train model.image_encoder (an AdaptiveWAM's) on uint8 frames [N, H, W, 3]; then, once all cfg.steps
-    are done, measure and store the latent statistics. Returns (loss log, steps done)."""
+                      save_every: int = 100, stop_after: int | None = None, stop_file=None, show_progress: bool = True):
+    """Train model.image_encoder (an AdaptiveWAM's) on uint8 frames [N, H, W, 3]; then measure and store the
+    latent statistics of the weights reached (also when this call stopped early: they are not part of the
+    resume point and are measured again at the end of a resumed run). Returns (loss log, steps done)."""
     import dataclasses
 
     from models.train_state import run_loop
@@ -160,9 +161,9 @@ def train_autoencoder(model, frames_uint8: np.ndarray, cfg: AutoencoderConfig, *
                          optimizer=optimizer, seed=cfg.seed, state_file=state_file, save_every=save_every,
                          lr_fn=lambda s: lr_at(s, cfg.steps, cfg.lr, cfg.warmup_steps, cfg.lr_final_fraction),
                          loss_fn=loss_fn, grad_clip=cfg.grad_clip, stop_after=stop_after,
-                         show_progress=show_progress)
+                         stop_file=stop_file, show_progress=show_progress)
     encoder.eval()
-    if done == cfg.steps:
+    if done > 0:
         pick = np.linspace(0, len(frames_uint8) - 1, min(cfg.stats_frames, len(frames_uint8))).round().astype(int)
         set_latent_stats(encoder, *measure_latent_stats(encoder, frames_uint8[pick]))
     return log, done

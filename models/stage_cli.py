@@ -4,7 +4,9 @@ models/video_train.py) behind the existing `awam train` options.
 Both stages start from the seeded base random-init:tiny:0 and write an overlay checkpoint on it
 (models/checkpoint.py): autoencoder -> image_encoder.*; video (from --init, the autoencoder checkpoint)
 -> image_encoder.*, backbone.*, text_encoder.*. The resume point `<--out>.state.pt` is written every
---save-every steps: running the same command again continues a killed or --stop-after run. The record
+--save-every steps: running the same command again continues a killed or --stop-after run; creating
+`<--out>.stop` ends a run after its current step. A run that ends early still writes its checkpoint, val
+metrics and record (with "complete": false and its "steps_done"). The record
 (command, scene counts and seeds, config, loss curve, val metrics, wall time, torch version) is appended
 to --record (default `<--out>.json`). torch is imported inside the functions only.
 """
@@ -127,14 +129,11 @@ def run_stage(args) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted; resume point {state_file}: run the same command to continue", file=sys.stderr)
         return 130
-    if result is None:
-        print(f"stopped at --stop-after {args.stop_after}; resume point {state_file}: run the same command "
-              f"without --stop-after (or with a larger one) to continue")
-        return 0
-    train_cfg, log, metrics, keys = result
+    train_cfg, log, metrics, keys, done = result
     path = save_overlay_checkpoint(model, base, keys, out)
     record = {
         "stage": args.stage, "command": command_line(), "base": base, "init": args.init,
+        "steps_done": done, "complete": done == train_cfg["steps"],
         "train_scenes": scene_summary(args.scenes, train), "val_scenes": scene_summary(args.val, val),
         "train_config": train_cfg, "threads": args.threads, "torch": torch.__version__,
         "loss_log": log, "val_metrics": metrics,
@@ -146,7 +145,16 @@ def run_stage(args) -> int:
     append_record(record_path, record)
     print(f"{args.stage}: loss {log[0]['loss']:.4f} -> {log[-1]['loss']:.4f}; val {metrics}")
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB), record appended to {record_path}")
+    if done < train_cfg["steps"]:
+        print(f"stopped after step {done} of {train_cfg['steps']} (the checkpoint holds that state); resume point "
+              f"{state_file}: remove {stop_file_path(out)} if present and run the same command without "
+              f"--stop-after (or with a larger one) to continue")
     return 0
+
+
+def stop_file_path(out) -> Path:
+    """`touch` this file to end a running stage after its current step, as --stop-after would."""
+    return Path(str(out) + ".stop")
 
 
 def _overlay_keys(path) -> set:
@@ -164,16 +172,14 @@ def _autoencoder(args, model, train, val, state_file):
     frames = np.concatenate([s.frames for s in train])
     cfg = AutoencoderConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
     log, done = train_autoencoder(model, frames, cfg, state_file=state_file, save_every=args.save_every,
-                                  stop_after=args.stop_after)
-    if done < cfg.steps:
-        return None
+                                  stop_after=args.stop_after, stop_file=stop_file_path(args.out))
     val_frames = np.concatenate([s.frames for s in val])
     metrics = {"val": evaluate(model.image_encoder, val_frames),
                "train_sample": evaluate(model.image_encoder, frames[:: max(1, len(frames) // 2000)]),
                "latent_mean": [round(float(v), 5) for v in model.image_encoder.latent_mean],
                "latent_std": [round(float(v), 5) for v in model.image_encoder.latent_std]}
     keys = [k for k in model.state_dict() if k.startswith("image_encoder.")]
-    return dataclasses.asdict(cfg), log, metrics, keys
+    return dataclasses.asdict(cfg), log, metrics, keys, done
 
 
 def _video(args, model, train, val, state_file):
@@ -190,10 +196,8 @@ def _video(args, model, train, val, state_file):
     train_data, val_data = data(train), data(val)
     cfg = VideoConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
     log, done = train_video(model, train_data, cfg, state_file=state_file, save_every=args.save_every,
-                            stop_after=args.stop_after)
-    if done < cfg.steps:
-        return None
+                            stop_after=args.stop_after, stop_file=stop_file_path(args.out))
     metrics = validation_loss(model, val_data, model.cfg.noise, sigma_indices=(5, 17, 30))
     metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val])
     keys = [k for k in model.state_dict() if k.startswith(("image_encoder.", "backbone.", "text_encoder."))]
-    return dataclasses.asdict(cfg), log, metrics, keys
+    return dataclasses.asdict(cfg), log, metrics, keys, done

@@ -104,14 +104,16 @@ def progress_bar(total: int, initial: int, label: str):
 
 def run_loop(*, stage: str, config: dict, steps: int, params: dict, optimizer, lr_fn, loss_fn, seed: int,
              state_file: Path | None, save_every: int = 100, grad_clip: float | None = 1.0, log_every: int = 10,
-             stop_after: int | None = None, show_progress: bool = True) -> tuple[list, int]:
+             stop_after: int | None = None, stop_file: Path | None = None,
+             show_progress: bool = True) -> tuple[list, int]:
     """The one training loop of the pre-training stages, resumable at any multiple of save_every.
 
     params: {name: Parameter} of the trainable tensors (saved in the resume point); lr_fn(step) -> lr;
     loss_fn(step, rng, generator) -> (loss tensor, info dict) draws its batch with the numpy `rng` and its
     noise with the torch `generator` only, so (seed, resume point) fixes every draw. A resume point at
     `state_file` with this stage and config is continued; stop_after ends this call after that many total
-    steps (the resume point is written there). Returns (loss log [{"step", "loss", ...}], steps done).
+    steps, and so does the appearance of `stop_file` (checked before every step; the resume point is
+    written where the call ends). Returns (loss log [{"step", "loss", ...}], steps done).
     """
     generator = torch.Generator().manual_seed(int(seed))
     rng = np.random.default_rng(int(seed))
@@ -140,6 +142,9 @@ def run_loop(*, stage: str, config: dict, steps: int, params: dict, optimizer, l
     done = start
     try:
         for step in range(start, end):
+            if stop_file is not None and Path(stop_file).exists():
+                end = step
+                break
             lr = lr_fn(step)
             for group in optimizer.param_groups:
                 group["lr"] = lr

@@ -100,7 +100,7 @@ def trainable_parameters(model) -> dict:
 
 
 def train_video(model, data: VideoData, cfg: VideoConfig, *, state_file=None, save_every: int = 50,
-                stop_after: int | None = None, show_progress: bool = True):
+                stop_after: int | None = None, stop_file=None, show_progress: bool = True):
     """Train backbone + text encoder of `model` (its image encoder frozen) on `data`. Returns (log, done)."""
     from models.train_state import run_loop
 
@@ -124,7 +124,7 @@ def train_video(model, data: VideoData, cfg: VideoConfig, *, state_file=None, sa
                         optimizer=optimizer, seed=cfg.seed, state_file=state_file, save_every=save_every,
                         lr_fn=lambda s: lr_at(s, cfg.steps, cfg.lr, cfg.warmup_steps, cfg.lr_final_fraction),
                         loss_fn=loss_fn, grad_clip=cfg.grad_clip, stop_after=stop_after,
-                        show_progress=show_progress)
+                        stop_file=stop_file, show_progress=show_progress)
     finally:
         model.eval()
         for p in model.parameters():
