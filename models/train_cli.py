@@ -21,8 +21,7 @@ example:
 
 world-model pre-training (resumable: run the same command again after a kill):
   awam train --stage autoencoder --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/ae.safetensors
-  awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val \
-      --out /tmp/world.safetensors
+  awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/w.safetensors
 """
 
 
