@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "keygen": ("runtime.keygen_cli", "write a new Ed25519 key pair for signing bundles"),
     "sign": ("runtime.sign_cli", "validate a bundle and write its detached signature"),
     "text-table": ("export.text_table_cli", "encode every caption with umT5-XXL once into a text-context table"),
+    "imagine": ("models.imagine_cli", "imagine a scene's future frames (bundle --with-video or checkpoint)"),
 }
 
 

@@ -54,6 +54,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-pytorch", action="store_true", help="skip the PyTorch arms (P2 says so)")
     parser.add_argument("--no-rss", action="store_true", help="skip the peak-RSS probe (P7)")
     parser.add_argument("--no-op-profile", action="store_true", help="skip the per-operator profile")
+    parser.add_argument("--video", action="store_true",
+                        help="also time video generation (40 steps x 2 passes) against planning: the table's P5 "
+                             "(a bundle exported --with-video)")
 
 
 def _stats(samples_ms) -> dict:
@@ -98,6 +101,8 @@ def _bench(args) -> int:
 
     trust = trust_kwargs(args, "awam bench")
     bundle = load_bundle(args.bundle, **trust)
+    if args.video and "video" not in bundle.manifest:
+        raise ValueError(f"{args.bundle}: --video needs a bundle exported with --with-video")
     model = None
     if not args.no_pytorch:
         import torch
@@ -113,7 +118,7 @@ def _bench(args) -> int:
     collected = collect(args.bundle, scenes, frames=args.frames, warmup=args.warmup, threads=args.threads,
                         thread_counts=thread_counts, variants=variants, model=model, pytorch_modes=modes,
                         rss=not args.no_rss, op_profile=not args.no_op_profile,
-                        progress=lambda text: print(text, file=sys.stderr), trust=trust)
+                        progress=lambda text: print(text, file=sys.stderr), trust=trust, video=args.video)
     after = machine()
     results = mode_results(collected, modes)
     rows = ratio_rows(collected)

@@ -169,7 +169,7 @@ def profile_heaviest_graph(bundle, graph: str, scenes_dir, threads: int, calls: 
 
 def collect(bundle_dir, scenes_dir, *, frames: int, warmup: int, threads: int, thread_counts=(1, 2),
             variants=(), model=None, pytorch_modes=("full", "trace", "adaptive"), rss: bool = True,
-            op_profile: bool = True, progress=None, trust: dict | None = None) -> Collected:
+            op_profile: bool = True, progress=None, trust: dict | None = None, video: bool = False) -> Collected:
     from calibration.replay import early_block
     from runtime.bundle import load_bundle
     from runtime.planner import Runtime
@@ -198,11 +198,12 @@ def collect(bundle_dir, scenes_dir, *, frames: int, warmup: int, threads: int, t
         arms[f"var_full:{label}"] = _runtime_arm(vrt, "full")
         arms[f"var_adaptive:{label}"] = _runtime_arm(vrt, "adaptive", eta=float(vb.eta))
         loaded_variants.append((label, vb))
-    from bench.video import video_generation_arm
+    if video:
+        from bench.video import video_generation_arm
 
-    video = video_generation_arm(bundle, threads)
-    if video is not None:
-        arms["video"] = video
+        arm = video_generation_arm(bundle, runtime)
+        if arm is not None:
+            arms["video"] = arm
     bench_frames = scene_frames(scenes_dir, warmup + frames)
     samples = interleave(arms, bench_frames, warmup,
                          on_frame=(lambda k: progress(f"bench: frame {k + 1}/{len(bench_frames)}")) if progress else None)
@@ -278,7 +279,7 @@ def rows_adaptive(c: Collected) -> list[Row]:
 
 def rows_video(c: Collected) -> list[Row]:
     if "video" not in c.samples:
-        return [missing_row("P5", "planning / full video generation", "not in this bundle (no --with-video graphs)")]
+        return [missing_row("P5", "planning / full video generation", "not measured (needs a --with-video bundle and awam bench --video)")]
     return [ratio_row("P5", "planning / full video generation", "full path", _ms(c, "rt_full"), "video",
                       _ms(c, "video"))]
 

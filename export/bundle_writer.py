@@ -41,6 +41,9 @@ TOLERANCES = {
     "head": {"atol": 2e-3, "rtol": 1e-4},
     "scorer_image": {"atol": 1e-4, "rtol": 1e-4},
     "scorer_traj": {"atol": 1e-5, "rtol": 1e-4},
+    "video_prologue": {"atol": 1e-4, "rtol": 1e-4},
+    "video_head": {"atol": 1e-4, "rtol": 1e-4},
+    "image_decoder": {"atol": 1e-4, "rtol": 1e-4},
 }
 """Per-graph-kind parity tolerances written to the manifest (|ort - torch| <= atol + rtol * |torch|).
 
@@ -159,7 +162,7 @@ def _progress(pbar, done: int, label: str) -> None:
 def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_frames: int = 2,
                  external: str = "auto", external_threshold_bytes: int = DEFAULT_EXTERNAL_THRESHOLD_BYTES,
                  opset: int = DEFAULT_OPSET, progress_stream=sys.stderr, release: int = 1,
-                 signing_key=None, text_table: CaptionTable | None = None) -> BundleSummary:
+                 signing_key=None, text_table: CaptionTable | None = None, with_video: bool = False) -> BundleSummary:
     """Export `model` (an AdaptiveWAM) to a bundle at `out_dir` and return what was written.
 
     source: the manifest's model.source ('checkpoint <sha256>' or 'random-init:PRESET:SEED').
@@ -168,7 +171,8 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     'always' or 'never'. release: the manifest's release version (runtime.release). signing_key: an
     Ed25519 private key (or PEM path) to sign the bundle with (runtime.signing); None leaves it unsigned.
     text_table: the caption table (required when the model's text encoder is external, e.g. umT5-XXL;
-    otherwise built from the model's text encoder).
+    otherwise built from the model's text encoder). with_video: add the video graphs and the manifest's
+    `video` block (docs/bundle.md).
     """
     start = time.monotonic()
     out_dir = Path(out_dir)
@@ -182,7 +186,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
     if text_table is None:
         text_table = model_caption_table(model)
     text_table = check_table(text_table, cfg, "text table")
-    graphs = build_graphs(model)
+    graphs = build_graphs(model, with_video=with_video)
     frames = [random_frame(cfg, FIXTURE_SEED_BASE + k) for k in range(max(fixture_frames, 1))]
     cases = graph_cases(graphs, cfg, frames[0], text_table)
     e2e = plan_cases(cfg.exits, eta) if fixture_frames else []
@@ -210,7 +214,7 @@ def write_bundle(model, out_dir, *, source: str, eta: float = 90.0, fixture_fram
 
     manifest = write_manifest(root, cfg, entries, source=source, eta=eta, opset=opset,
                               text=write_table(root, text_table, cfg.text.n_tokens, caption_spec(cfg)),
-                              release=release)
+                              release=release, extra={"video": video_block(cfg)} if with_video else None)
     summary.manifest_sha256 = manifest["manifest_sha256"]
 
     fixtures = root / "fixtures"
@@ -261,12 +265,13 @@ def caption_spec(cfg) -> dict:
 
 
 def write_manifest(root: Path, cfg, entries: dict, *, source: str, eta: float, opset: int, text: dict,
-                   extra_model: dict | None = None, release: int = 1) -> dict:
+                   extra_model: dict | None = None, release: int = 1, extra: dict | None = None) -> dict:
     """Assemble, sign and write manifest.json for the graph `entries` ({name: file entry}); returns it.
 
     text: the manifest's text block (export.text_table.write_table). extra_model: more fields of the
     manifest's `model` object (the streaming export adds its dtype). release: the manifest's release
-    version (runtime.release; the vehicle refuses an older one than it last ran)."""
+    version (runtime.release; the vehicle refuses an older one than it last ran). extra: more top-level
+    manifest fields (the `video` block of a --with-video export)."""
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "format": FORMAT,
@@ -286,10 +291,22 @@ def write_manifest(root: Path, cfg, entries: dict, *, source: str, eta: float, o
         "noise_policy": {"generator": "numpy.random.default_rng(seed)", "order": "docs/contracts.md"},
         "latency_profile": None,
         "release": {"version": int(release)},
+        **(extra or {}),
     }
     manifest = sign(json.loads(json.dumps(manifest)))  # plain JSON types (tuples -> lists) before signing
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return manifest
+
+
+def video_block(cfg) -> dict:
+    """The manifest's `video` block: the sampler the runtime runs with the video graphs."""
+    from models.flow_matching import sampling_schedule
+    from models.imagine import DEFAULT_GUIDANCE
+
+    timesteps, sigmas = sampling_schedule(cfg.noise)
+    return {"solver": "euler", "guidance": DEFAULT_GUIDANCE, "timesteps": [int(t) for t in timesteps],
+            "sigmas": [float(v) for v in sigmas], "uncond_text_context": "zeros",
+            "future_frames_s": [2.0, 4.0]}
 
 
 def write_plan_fixture(path: Path, frame: Frame, result) -> None:

@@ -67,6 +67,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="precomputed caption -> text-context table (awam text-table); required for a "
                              "preset whose text encoder is external (umT5-XXL), else the model's own encoder "
                              "encodes every caption")
+    parser.add_argument("--with-video", action="store_true",
+                        help="also export the video-generation graphs (video prologue, video head, image decoder)")
     parser.add_argument("--external-data", choices=("auto", "always", "never"), default="auto",
                         help="ONNX external data: above --external-threshold-mb (auto), for every graph, "
                              "or never (default: auto)")
@@ -129,7 +131,7 @@ def run(args) -> int:
         table = load_table_file(args.text_table) if args.text_table else None
         summary = write_bundle(model, args.out, source=source, eta=args.eta, fixture_frames=args.fixtures,
                                external=args.external_data, external_threshold_bytes=threshold,
-                               release=args.release, signing_key=args.key, text_table=table)
+                               release=args.release, signing_key=args.key, text_table=table, with_video=args.with_video)
     except (BundleWriteError, ValueError) as exc:
         print(f"awam export: {exc}", file=sys.stderr)
         return 2

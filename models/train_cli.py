@@ -26,17 +26,24 @@ example:
   awam train --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/tiny.safetensors --steps 3000
   awam train --stage grpo --init /tmp/tiny.safetensors --scenes /tmp/awam_train --val /tmp/awam_val \
       --out /tmp/tiny-rl.safetensors --steps 200
+
+world-model pre-training (resumable: run the same command again after a kill):
+  awam train --stage autoencoder --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/ae.safetensors
+  awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/w.safetensors
 """
 
-STAGES = ("heads", "grpo", "ego-mlp", "eval")
+STAGES = ("heads", "grpo", "ego-mlp", "eval", "autoencoder", "video")
+WORLD_MODEL_STAGES = ("autoencoder", "video")  # models/stage_cli.py
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
     parser.add_argument("--stage", choices=STAGES, default="heads",
-                        help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline")
-    parser.add_argument("--init", metavar="CKPT", default=None, help="grpo: the imitation checkpoint to refine")
+                        help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
+                             "autoencoder / video: world-model pre-training (models/stage_cli.py)")
+    parser.add_argument("--init", metavar="CKPT", default=None,
+                        help="grpo/eval: the imitation checkpoint; video: the autoencoder stage's checkpoint")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--val-from", type=int, default=0, metavar="I",
@@ -44,8 +51,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
-    parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates (default: 3000)")
-    parser.add_argument("--batch", type=int, default=64, help="actor batch (default: 64)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="updates (default: heads 3000, autoencoder 3000, video 2000)")
+    parser.add_argument("--batch", type=int, default=None, help="batch (default: heads 64, autoencoder 32, video 32)")
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
@@ -61,12 +69,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
+    parser.add_argument("--save-every", type=int, default=50, metavar="N",
+                        help="autoencoder / video: write the resume point <out>.state.pt every N steps (default: 50)")
+    parser.add_argument("--stop-after", type=int, default=None, metavar="N",
+                        help="autoencoder / video: stop after N total steps (resume later with the same command)")
+    parser.add_argument("--imagine-val", type=int, default=50, metavar="N",
+                        help="--stage video: val scenes imagined for the PSNR at the end (default: 50)")
 
 
 def _check(args) -> None:
     for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
+        raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
     if args.stage in ("grpo", "eval") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
     if args.val_from < 0:
@@ -94,11 +110,20 @@ def _load(directory: str, limit: int | None, label: str, skip: int = 0):
 
 
 def run(args) -> int:
+    from models.stage_cli import apply_defaults, run_stage
+
+    if args.stage in WORLD_MODEL_STAGES:
+        apply_defaults(args)
+    else:
+        args.steps = 3000 if args.steps is None else args.steps
+        args.batch = 64 if args.batch is None else args.batch
     try:
         _check(args)
     except ValueError as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
+    if args.stage in WORLD_MODEL_STAGES:
+        return run_stage(args)
     import dataclasses
     import datetime
     import time

@@ -291,7 +291,7 @@ def load_bundle(path: str | os.PathLike, *, trusted_keys=None, allow_unsigned: b
     except ValueError as exc:
         raise BundleError(f"{MANIFEST}: {exc}") from None
     exits = tuple(data["exits"])
-    kinds = manifest_schema.expected_graphs(list(exits))
+    kinds = manifest_schema.expected_graphs(list(exits), video="video" in data)
     graphs = {name: _load_graph(root, name, kinds[name], data["graphs"][name], data["opset"]) for name in kinds}
     _check_shapes(graphs, exits)
     check_semantics(data, graphs, exits, DEFAULT_MEMORY_LIMIT_BYTES if memory_limit_bytes is None

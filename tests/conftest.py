@@ -18,7 +18,7 @@ def tiny_export(tmp_path_factory) -> subprocess.CompletedProcess:
     CLI's (its summary table and progress bar, for tests of the export command itself)."""
     out = tmp_path_factory.mktemp("tiny_bundle") / "B"
     proc = subprocess.run([sys.executable, "-m", "awam", "export", "--config", "tiny", "--random-init", "--seed", "0",
-                           "--out", str(out), "--fixtures", "1"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
+                           "--out", str(out), "--fixtures", "1", "--with-video"], cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return proc
 
