@@ -35,8 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
     parser.add_argument("--stage", choices=STAGES, default="heads",
-                        help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline")
-    parser.add_argument("--init", metavar="CKPT", default=None, help="grpo: the imitation checkpoint to refine")
+                        help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
+                             "eval: validate --init, write the record only")
+    parser.add_argument("--init", metavar="CKPT", default=None, help="grpo / eval: the checkpoint to refine / validate")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--val-from", type=int, default=0, metavar="I",
@@ -44,7 +45,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
-    parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates (default: 3000)")
+    parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates, or GRPO updates (default: 3000)")
     parser.add_argument("--batch", type=int, default=64, help="actor batch (default: 64)")
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
