@@ -45,7 +45,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
-    parser.add_argument("--steps", type=int, default=3000, help="actor (and scorer) updates, or GRPO updates (default: 3000)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="actor (and scorer) updates, or GRPO updates (default: 3000 heads, 200 grpo)")
     parser.add_argument("--batch", type=int, default=64, help="actor batch (default: 64)")
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
@@ -66,7 +67,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _check(args) -> None:
     for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.stage in ("grpo", "eval") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
@@ -167,12 +168,14 @@ def run(args) -> int:
         from models.grpo import GRPOConfig, train_grpo
         before = validate(model, val_feats, val_scenes, baselines)
         print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
-        tc = GRPOConfig(steps=args.steps, seed=args.seed, **({"lr": args.lr} if args.lr else {}))
+        tc = GRPOConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                        **({"steps": args.steps} if args.steps else {}))
         glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress)
         log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
     else:
         before = None
-        tc = TrainConfig(steps=args.steps, batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+        tc = TrainConfig(batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                         **({"steps": args.steps} if args.steps else {}),
                          head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
                          final_scorer_steps=args.final_scorer_steps)
         log = train(model, train_feats, train_scenes, tc, progress=progress)
