@@ -52,7 +52,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val", required=True, metavar="DIR", help="validation scene directory")
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
     parser.add_argument("--steps", type=int, default=None,
-                        help="updates (default: heads 3000, autoencoder 3000, video 2000)")
+                        help="updates (default: heads 3000, grpo 200, autoencoder 3000, video 2000)")
     parser.add_argument("--batch", type=int, default=None, help="batch (default: heads 64, autoencoder 32, video 32)")
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
@@ -79,7 +79,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _check(args) -> None:
     for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
@@ -115,8 +115,7 @@ def run(args) -> int:
     if args.stage in WORLD_MODEL_STAGES:
         apply_defaults(args)
     else:
-        args.steps = 3000 if args.steps is None else args.steps
-        args.batch = 64 if args.batch is None else args.batch
+        args.batch = 64 if args.batch is None else args.batch  # --steps None: the stage config's (3000 / 200)
     try:
         _check(args)
     except ValueError as exc:
@@ -191,12 +190,14 @@ def run(args) -> int:
         from models.grpo import GRPOConfig, train_grpo
         before = validate(model, val_feats, val_scenes, baselines)
         print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
-        tc = GRPOConfig(steps=args.steps, seed=args.seed, **({"lr": args.lr} if args.lr else {}))
+        tc = GRPOConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                        **({"steps": args.steps} if args.steps else {}))
         glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress)
         log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
     else:
         before = None
-        tc = TrainConfig(steps=args.steps, batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+        tc = TrainConfig(batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                         **({"steps": args.steps} if args.steps else {}),
                          head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
                          final_scorer_steps=args.final_scorer_steps)
         log = train(model, train_feats, train_scenes, tc, progress=progress)
