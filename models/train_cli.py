@@ -41,7 +41,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
     parser.add_argument("--stage", choices=STAGES, default="heads",
                         help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
-                             "autoencoder / video: world-model pre-training (models/stage_cli.py)")
+                             "eval: validate --init, write the record only; autoencoder / video: world-model "
+                             "pre-training (models/stage_cli.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
                         help="grpo/eval: the imitation checkpoint; video: the autoencoder stage's checkpoint")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
