@@ -155,8 +155,8 @@ def graph_cases(graphs, cfg, frame: Frame, table) -> dict[str, tuple[dict[str, n
         return outputs
 
     latent = run("image_encoder", {"image": x["backbone_image"]})["latent"]
-    prologue = run("prologue", {"latent": latent, "video_noise": x["video_noise"],
-                                "text_context": text_context(table, x["caption"], cfg.text.n_tokens)})
+    caption_context = text_context(table, x["caption"], cfg.text.n_tokens)
+    prologue = run("prologue", {"latent": latent, "video_noise": x["video_noise"], "text_context": caption_context})
     feature = run("scorer_image", {"image": x["scorer_image"]})["image_feature"]
     hidden, previous, trajectories = prologue["hidden"], 0, []
     for exit_block in cfg.exits:
@@ -174,7 +174,7 @@ def graph_cases(graphs, cfg, frame: Frame, table) -> dict[str, tuple[dict[str, n
 
         timestep = np.array([float(sampling_schedule(cfg.noise)[0][0])], dtype=np.float32)
         video = run("video_prologue", {"latent": latent, "video_latent": x["video_noise"],
-                                       "text_context": text_context, "timestep": timestep})
+                                       "text_context": caption_context, "timestep": timestep})
         hidden, previous = video["hidden"], 0
         for exit_block in cfg.exits:
             segment = specs[f"segment_{previous}_{exit_block}"]
