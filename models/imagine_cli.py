@@ -24,6 +24,9 @@ def configure(parser) -> None:
                         help="CFG scale (default: the bundle's, 5.0 for a checkpoint)")
     parser.add_argument("--threads", type=int, default=1, help="intra-op threads (default: 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    from runtime.trust_cli import add_trust_arguments
+
+    add_trust_arguments(parser)  # for a bundle source (a checkpoint is not a bundle and is not signed)
 
 
 def _imagine_bundle(args, scene):
@@ -31,7 +34,9 @@ def _imagine_bundle(args, scene):
     from runtime.planner import Runtime
     from runtime.video import VideoGenerator
 
-    runtime = Runtime(load_bundle(args.source), intra_op_threads=args.threads)
+    from runtime.trust_cli import trust_kwargs
+
+    runtime = Runtime(load_bundle(args.source, **trust_kwargs(args, "awam imagine")), intra_op_threads=args.threads)
     generator = VideoGenerator(runtime)
     if args.guidance is not None:
         generator.guidance = float(args.guidance)

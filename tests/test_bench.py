@@ -37,7 +37,7 @@ def test_bench_times_both_planners_on_the_same_frames(tiny_bundle, tmp_path):
         assert r["ratio_pytorch_over_runtime"] == r["pytorch"]["median_ms"] / r["runtime"]["median_ms"]
     keys = [r["key"] for r in report["ratios"]]
     assert {"P1", "P2", "P3", "P4", "P5", "P6", "P7", "T"} <= set(keys)  # one table, every figure
-    assert next(r for r in report["ratios"] if r["key"] == "P5")["note"].startswith("not in this bundle")
+    assert next(r for r in report["ratios"] if r["key"] == "P5")["note"].startswith("not measured")
     assert report["op_profile"]["ops"] and report["machine"]["after"]["loadavg"]
     full = report["results"][0]["stage_medians_ms"]
     assert "head@30" in full and "head@5" not in full  # full mode runs every segment, decodes the last exit only

@@ -41,7 +41,8 @@ def _awam(*args, check=True, env=None, timeout=900) -> subprocess.CompletedProce
 @pytest.fixture(scope="module")
 def bundle(tiny_export, tiny_bundle) -> Path:
     """The session's shared export (tests/conftest.py: the same command, seed 0, one fixture frame)."""
-    assert SEED == 0 and tiny_export.args[-2:] == ["--fixtures", "1"]
+    args = tiny_export.args
+    assert SEED == 0 and args[args.index("--fixtures") + 1] == "1"
     assert "total" in tiny_export.stdout and "segment_22_30" in tiny_export.stdout  # the summary table
     assert "export [" in tiny_export.stderr  # the progress bar
     return tiny_bundle

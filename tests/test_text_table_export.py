@@ -41,7 +41,7 @@ def test_external_encoder_table_exports_plans_and_verifies(tmp_path):
     with pytest.raises(ValueError, match="external text encoder"):
         write_bundle(model, tmp_path / "none", source="test", fixture_frames=0, progress_stream=None)
     write_bundle(model, tmp_path / "B", source="test", fixture_frames=1, progress_stream=None, text_table=table)
-    bundle = load_bundle(tmp_path / "B")
+    bundle = load_bundle(tmp_path / "B", allow_unsigned=True)
     assert "text_encoder" not in bundle.graphs and bundle.text.contexts.shape == table.contexts.shape
     assert bundle.manifest["text"]["encoder"] == "umt5-xxl"
 

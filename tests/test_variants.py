@@ -26,8 +26,9 @@ VARIANTS = {
 
 
 def _awam(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "awam", *map(str, args)], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
+    """The CLI on the session's unsigned test bundles (--allow-unsigned: development mode)."""
+    return subprocess.run([sys.executable, "-m", "awam", *map(str, args), "--allow-unsigned"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_variant_manifest_records_the_choices_and_carries_no_parent_eta(variants
     from export.variants import PLANS
     from runtime.bundle import load_bundle
 
-    parent, bundle = load_bundle(tiny_bundle), load_bundle(variants[name])
+    parent, bundle = load_bundle(tiny_bundle, allow_unsigned=True), load_bundle(variants[name], allow_unsigned=True)
     variant = bundle.manifest["variant"]
     assert variant["name"] == name and variant["parent"]["manifest_sha256"] == parent.manifest_sha256
     assert set(variant["graphs"]) == set(parent.graphs)  # every graph of the manifest, none named in code

@@ -141,7 +141,7 @@ def test_one_sampler_step_in_pytorch_equals_one_step_of_the_runtime_video_graphs
 
     model = random_init_model("tiny", 0)
     bundle = _with_live_video_head(tiny_bundle, model, tmp_path)
-    generator = VideoGenerator(Runtime(load_bundle(bundle), intra_op_threads=1))
+    generator = VideoGenerator(Runtime(load_bundle(bundle, allow_unsigned=True), intra_op_threads=1))
     frame = random_frame(model.cfg, 7)
     x = frame_inputs(model.cfg, frame)
     cond, _ = generator.prepare(frame.image, frame.ego_history)
@@ -166,7 +166,7 @@ def test_one_sampler_step_in_pytorch_equals_one_step_of_the_runtime_video_graphs
 def test_awam_imagine_on_a_video_bundle_writes_the_strip_and_prints_psnr(tiny_bundle, tmp_path):
     out = tmp_path / "strip.png"
     proc = subprocess.run([sys.executable, "-m", "awam", "imagine", str(tiny_bundle), "--scene",
-                           str(FIXTURES / "fixtures-000003.npz"), "--out", str(out), "--json"],
+                           str(FIXTURES / "fixtures-000003.npz"), "--out", str(out), "--json", "--allow-unsigned"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     import json
