@@ -93,7 +93,8 @@ def free_blocks(model: AdaptiveWAM, first: int, last: int) -> None:
 
 
 def composed_source_string(paths: dict) -> str:
-    """'composed dit=<sha256 of index> ... ' binding every piece by content (shards hashed via the index)."""
+    """'composed adapter=<sha256> dit=<sha256> ...' binding every piece by content (a directory's digest is
+    the sha256 over 'name\0sha256\n' of its files in name order, docs/bundle.md)."""
     parts = []
     for name in sorted(paths):
         path = Path(paths[name])
