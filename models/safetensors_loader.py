@@ -182,16 +182,17 @@ class ShardedReader:
 
     Opening validates what `load_sharded_state_dict` validates except the tensor bytes: the index schema,
     the shard paths, that every shard holds exactly the keys the index assigns to it, the dtypes, and
-    metadata.total_size against the shard headers. No tensor is read until `get(key)`, which reads that
-    one tensor from its memory-mapped shard. Use as a context manager (closes the shard handles).
+    metadata.total_size against the shard headers. No tensor is read until `get(key)`, which maps its
+    shard, reads that one tensor and unmaps it again (a handle kept open for the whole export left every
+    page read so far resident as file-backed RSS: 4.7 GiB by the middle of the real-size export).
     """
 
     def __init__(self, directory):
         self.directory = Path(directory)
         if not self.directory.is_dir():
             raise CheckpointError(f"{self.directory}: not a directory")
-        self._handles: dict[Path, object] = {}
         self._where: dict[str, Path] = {}
+        self._meta: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
         index_path = self.directory / INDEX_NAME
         if index_path.is_file():
             weight_map, total_size = read_index(self.directory)
@@ -230,13 +231,15 @@ class ShardedReader:
             if extra:
                 raise CheckpointError(f"{path}: holds {len(extra)} key(s) the index does not assign to it, "
                                       f"e.g. {extra[:5]}")
-        self._handles[path] = handle
         for key in keys:
-            dtype = _SAFETENSORS_DTYPES.get(handle.get_slice(key).get_dtype())
+            piece = handle.get_slice(key)
+            dtype = _SAFETENSORS_DTYPES.get(piece.get_dtype())
             if dtype not in ALLOWED_DTYPES:
-                raise CheckpointError(f"{path}: tensor '{key}' has dtype {handle.get_slice(key).get_dtype()}, "
+                raise CheckpointError(f"{path}: tensor '{key}' has dtype {piece.get_dtype()}, "
                                       f"expected one of {[str(d) for d in ALLOWED_DTYPES]}")
             self._where[key] = path
+            self._meta[key] = (tuple(int(n) for n in piece.get_shape()), dtype)
+        del handle
 
     def __enter__(self) -> "ShardedReader":
         return self
@@ -245,7 +248,7 @@ class ShardedReader:
         self.close()
 
     def close(self) -> None:
-        self._handles.clear()
+        """Nothing stays open between reads; kept for the context-manager protocol."""
 
     def keys(self) -> list[str]:
         return list(self._where)
@@ -254,10 +257,10 @@ class ShardedReader:
         return self._where[key]
 
     def shape(self, key: str) -> tuple[int, ...]:
-        return tuple(int(n) for n in self._handles[self._where[key]].get_slice(key).get_shape())
+        return self._meta[key][0]
 
     def dtype(self, key: str) -> torch.dtype:
-        return _SAFETENSORS_DTYPES[self._handles[self._where[key]].get_slice(key).get_dtype()]
+        return self._meta[key][1]
 
     def nbytes(self, key: str) -> int:
         count = 1
@@ -266,11 +269,11 @@ class ShardedReader:
         return count * torch.empty((), dtype=self.dtype(key)).element_size()
 
     def get(self, key: str) -> torch.Tensor:
-        """One tensor, read from its memory-mapped shard (a CPU tensor of the stored dtype)."""
+        """One tensor, read from its shard (a CPU tensor of the stored dtype that owns its memory)."""
+        path = self._where[key]
         try:
-            return self._handles[self._where[key]].get_tensor(key)
-        except KeyError:
-            raise
+            with safe_open(str(path), framework="pt") as shard:
+                return shard.get_tensor(key).clone()
         except Exception as error:
             raise CheckpointError(f"{self._where[key]}: cannot read tensor '{key}' ({error})") from None
 
