@@ -128,6 +128,8 @@ def routing_flip_excused(reference_qs, eta: float | None, q_tol: float) -> bool:
 def _check_plans(bundle, index: dict, tolerances: dict, providers, threads) -> list[dict]:
     from runtime.planner import Runtime
 
+    if not index.get("plans"):
+        return []  # a Runtime builds every graph's session: 20 GB for the real fp16 bundle on a CPU
     runtime = Runtime(bundle, providers=providers, intra_op_threads=threads)
     rows = []
     for i, case in enumerate(index.get("plans", [])):
