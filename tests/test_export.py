@@ -78,6 +78,8 @@ def test_every_graph_is_checker_clean_standard_and_matches_its_manifest_entry(bu
     for b in cfg["exits"]:
         expected |= {f"segment_{previous}_{b}", f"head_{b}"}
         previous = b
+    if "video" in manifest:  # the session's export is --with-video (tests/conftest.py)
+        expected |= {"video_prologue", "video_head", "image_decoder"}
     assert set(manifest["graphs"]) == expected
     assert manifest["opset"] == 18 and manifest["eta"] == {"value": 90.0, "provenance": {"source": "default"}}
     assert manifest["model"]["source"] == SOURCE
@@ -233,7 +235,7 @@ def test_verify_detects_a_different_model(bundle, manifest):
 
     other = load_model("random-init:tiny:1")[0]
     loaded = load_bundle(bundle, allow_unsigned=True)
-    rows = compare_graphs(loaded, build_graphs(other), [_fixture_graph_cases(loaded)])
+    rows = compare_graphs(loaded, build_graphs(other, with_video="video" in manifest), [_fixture_graph_cases(loaded)])
     bad = {r["graph"] for r in rows if not r["ok"]}
     assert {"image_encoder", "scorer_image", "segment_0_5", "head_5"} <= bad
     assert all("beyond atol" in r["problem"] for r in rows if not r["ok"])

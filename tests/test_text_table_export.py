@@ -45,8 +45,8 @@ def test_external_encoder_table_exports_plans_and_verifies(tmp_path):
     assert "text_encoder" not in bundle.graphs and bundle.text.contexts.shape == table.contexts.shape
     assert bundle.manifest["text"]["encoder"] == "umt5-xxl"
 
-    fixtures = check_bundle_fixtures(str(tmp_path / "B"))
+    fixtures = check_bundle_fixtures(str(tmp_path / "B"), trust={"allow_unsigned": True})
     assert fixtures["ok"], fixtures
-    report = verify_bundle(tmp_path / "B", model, "test", seeds=1)
+    report = verify_bundle(tmp_path / "B", model, "test", seeds=1, trust={"allow_unsigned": True})
     assert report["ok"], [r for r in report["graphs"] + report["plans"] if not r["ok"]]
     assert not any(r["graph"] == "text_contexts" for r in report["graphs"])  # nothing live to compare with

@@ -127,6 +127,7 @@ def _with_live_video_head(tiny_bundle: Path, model, tmp_path: Path) -> Path:
                  ["velocity"], path)
     manifest = json.loads((bundle / "manifest.json").read_text())
     manifest["graphs"]["video_head"].update(sha256=file_sha256(path), size=file_size(path))
+    manifest.pop("optimized", None)  # the saved optimized copies are of the old graph (a stale copy is refused)
     (bundle / "manifest.json").write_text(json.dumps(sign(manifest), indent=1, sort_keys=True))
     return bundle
 
