@@ -16,7 +16,6 @@ are onnxruntime's, not ONNX's.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -25,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from runtime import manifest as schema
-from runtime.bundle import Bundle, BundleError, load_bundle
+from runtime.bundle import Bundle, BundleError, _sha256_file, load_bundle
 
 OPTIMIZED_DIR = "graphs/optimized"
 SAVE_LEVEL = "extended"
@@ -43,16 +42,9 @@ def ort_level(name: str):
     return getattr(ort.GraphOptimizationLevel, _LEVELS[name])
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _entry(root: Path, path: Path) -> dict:
-    return {"file": path.relative_to(root).as_posix(), "sha256": _sha256(path), "size": path.stat().st_size}
+    digest, size = _sha256_file(str(path))
+    return {"file": path.relative_to(root).as_posix(), "sha256": digest, "size": size}
 
 
 def _write_manifest(root: Path, manifest: dict, signing_key=None) -> str:
