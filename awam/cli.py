@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("calibration.demo", "the main job: export, verify, trace, calibrate, plan the fixture scenes"),
     "inspect": ("models.inspect_cli", "parameter counts and state-dict tables of a preset or checkpoint"),
     "keygen": ("runtime.keygen_cli", "write a new Ed25519 key pair for signing bundles"),
-    "sign": ("runtime.sign_cli", "validate a bundle and write its detached signature"),
+    "sign": ("calibration.sign_cli", "validate a bundle and write its detached signature"),
     "text-table": ("export.text_table_cli", "encode every caption with umT5-XXL once into a text-context table"),
     "imagine": ("models.imagine_cli", "imagine a scene's future frames (bundle --with-video or checkpoint)"),
 }

@@ -4,6 +4,7 @@ Writes BUNDLE/signature.json, a detached Ed25519 signature over the canonical ma
 file by sha256), with the key id (runtime.signing, docs/bundle.md). With --release N the manifest's
 release version is set first (and manifest_sha256 recomputed). The bundle is loaded with the runtime's
 own checks (graphs, hashes, semantics) before anything is signed, so a broken bundle is never blessed.
+Lives in calibration/ beside the other manifest editors (the runtime package never imports calibration).
 """
 from __future__ import annotations
 
