@@ -169,6 +169,25 @@ def check_state_dict(module: nn.Module, state_dict: dict[str, torch.Tensor], sou
         raise CheckpointError(f"{source} does not fit {type(module).__name__}:\n" + "\n".join(problems))
 
 
+def load_official_pth(path, expected: dict[str, torch.Tensor], *, mmap: bool = False) -> dict[str, torch.Tensor]:
+    """An official `.pth` state dict (Wan2.2_VAE.pth, the umT5 encoder) read with weights_only=True, its
+    keys and shapes strictly equal to `expected` (a module's state_dict, meta tensors are fine). Raises
+    CheckpointError naming the file and the first missing / unexpected key or the mismatched shape."""
+    state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: expected a state dict, got {type(state).__name__}")
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: first missing key {missing[:1]}, first unexpected key {unexpected[:1]} "
+                              f"({len(missing)} missing, {len(unexpected)} unexpected)")
+    for key, tensor in state.items():
+        if tuple(tensor.shape) != tuple(expected[key].shape):
+            raise CheckpointError(f"{path}: {key} has shape {tuple(tensor.shape)}, "
+                                  f"expected {tuple(expected[key].shape)}")
+    return state
+
+
 def load_into(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str = "checkpoint",
               assign: bool = False) -> nn.Module:
     """Strictly load state_dict into module after `check_state_dict`; assign=True for meta-built modules."""

@@ -34,6 +34,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from models.safetensors_loader import load_official_pth
+
 
 @dataclass(frozen=True)
 class UMT5Config:
@@ -170,20 +172,9 @@ def load_official_t5(path, cfg: UMT5Config = UMT5_XXL, *, dtype: torch.dtype | N
     by name (torch.load weights_only=True, memory-mapped: the file's bf16 tensors are used in place unless
     `dtype` asks for a cast). Strict: the first missing or unexpected key, or a shape mismatch, is an
     error naming the file."""
-    state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
     with torch.device("meta"):
         model = UMT5Encoder(cfg)
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    if missing or unexpected:
-        raise ValueError(f"{path}: first missing key {missing[:1]}, first unexpected key {unexpected[:1]} "
-                         f"({len(missing)} missing, {len(unexpected)} unexpected)")
-    for key, tensor in state.items():
-        if tuple(tensor.shape) != tuple(expected[key].shape):
-            raise ValueError(f"{path}: {key} has shape {tuple(tensor.shape)}, expected {tuple(expected[key].shape)}")
+    state = load_official_pth(path, model.state_dict(), mmap=True)
     if dtype is not None:
         state = {k: v.to(dtype) for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)

@@ -43,6 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models.config import ImageEncoderConfig
+from models.safetensors_loader import load_official_pth
 
 STATS_PATH = Path(__file__).resolve().parent / "data" / "wan22_vae_latent_stats.json"
 TEMPORAL_DOWNSAMPLE = (False, True, True)
@@ -494,16 +495,5 @@ class SingleFrameEncoder2d(nn.Module):
 
 def load_official_vae(vae: Wan22VAE, path) -> None:
     """Load `Wan2.2_VAE.pth` (a plain state dict of tensors) by name, strictly, never unpickling objects."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
-    expected = vae.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    if missing or unexpected:
-        raise ValueError(f"{path}: first missing key {missing[:1]}, first unexpected key {unexpected[:1]} "
-                         f"({len(missing)} missing, {len(unexpected)} unexpected)")
-    for key, tensor in state.items():
-        if tuple(tensor.shape) != tuple(expected[key].shape):
-            raise ValueError(f"{path}: {key} has shape {tuple(tensor.shape)}, expected {tuple(expected[key].shape)}")
+    state = load_official_pth(path, vae.state_dict())
     vae.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
