@@ -16,6 +16,18 @@ from models.config import AWAMConfig, CameraConfig, ImageEncoderConfig
 STRIDE = 16
 
 
+def single_image(image: torch.Tensor) -> torch.Tensor:
+    """The Wan VAE single-frame interface's input check: RGB [B, 3, H, W] or [B, 3, 1, H, W], H and W
+    multiples of STRIDE -> [B, 3, H, W]; anything else is a ValueError naming the shape."""
+    if image.dim() == 5:
+        if image.shape[2] != 1:
+            raise ValueError(f"single-frame encoder got {image.shape[2]} frames")
+        image = image[:, :, 0]
+    if image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % STRIDE or image.shape[3] % STRIDE:
+        raise ValueError(f"expected RGB [B, 3, H, W] with H, W multiples of {STRIDE}, got {tuple(image.shape)}")
+    return image
+
+
 class TinyImageEncoder(nn.Module):
     """Encoder: 4 x (Conv 3x3 stride 2 + SiLU) over cfg.channels, then Conv 3x3 to z (mu).
     Decoder: Conv 3x3 from z + SiLU, 4 x (ConvTranspose 4x4 stride 2 + SiLU), Conv 3x3 to RGB."""
@@ -45,13 +57,7 @@ class TinyImageEncoder(nn.Module):
 
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """RGB [B, 3, H, W] or [B, 3, 1, H, W] in [-1, 1], H and W multiples of 16 -> [B, z, 1, H/16, W/16]."""
-        if image.dim() == 5:
-            if image.shape[2] != 1:
-                raise ValueError(f"single-frame encoder got {image.shape[2]} frames")
-            image = image[:, :, 0]
-        if image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % STRIDE or image.shape[3] % STRIDE:
-            raise ValueError(f"expected RGB [B, 3, H, W] with H, W multiples of {STRIDE}, got {tuple(image.shape)}")
-        mu = self.encoder(image)
+        mu = self.encoder(single_image(image))
         return ((mu - self.latent_mean[:, None, None]) / self.latent_std[:, None, None])[:, :, None]
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:

@@ -43,6 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models.config import ImageEncoderConfig
+from models.image_encoder import single_image
 from models.safetensors_loader import load_official_pth
 
 STATS_PATH = Path(__file__).resolve().parent / "data" / "wan22_vae_latent_stats.json"
@@ -390,16 +391,6 @@ def encode_2d(vae: "Wan22VAE", t: dict[str, torch.Tensor], image: torch.Tensor) 
     return z[:, :, None]
 
 
-def _check_image(image: torch.Tensor) -> torch.Tensor:
-    if image.dim() == 5:
-        if image.shape[2] != 1:
-            raise ValueError(f"single-frame encoder got {image.shape[2]} frames")
-        image = image[:, :, 0]
-    if image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % STRIDE or image.shape[3] % STRIDE:
-        raise ValueError(f"expected RGB [B, 3, H, W] with H, W multiples of {STRIDE}, got {tuple(image.shape)}")
-    return image
-
-
 # ------------------------------------------------------------------------------------------- the VAE
 
 class Wan22VAE(nn.Module):
@@ -451,11 +442,11 @@ class Wan22VAE(nn.Module):
 
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """RGB [B, 3, H, W] (or [B, 3, 1, H, W]) in [-1, 1] -> normalised latent [B, z, 1, H/16, W/16] (2-D path)."""
-        return encode_2d(self, encoder_2d_tensors(self), _check_image(image))
+        return encode_2d(self, encoder_2d_tensors(self), single_image(image))
 
     def encode_causal(self, image: torch.Tensor) -> torch.Tensor:
         """The same through the 3-D causal modules (the official first chunk); for parity checks."""
-        x = patchify(_check_image(image)[:, :, None])
+        x = patchify(single_image(image)[:, :, None])
         mu = self.conv1(self.encoder(x))[:, :self.z_dim]
         mean, inv_std = self._stats_like(mu)
         return (mu - mean) * inv_std
@@ -490,7 +481,7 @@ class SingleFrameEncoder2d(nn.Module):
         return {key: getattr(self, f"t{i}") for i, key in enumerate(self._keys)}
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return encode_2d(self._vae[0], self.tensors(), _check_image(image))
+        return encode_2d(self._vae[0], self.tensors(), single_image(image))
 
 
 def load_official_vae(vae: Wan22VAE, path) -> None:
