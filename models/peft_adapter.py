@@ -18,7 +18,6 @@ Every refusal is a CheckpointError naming the file and the field.
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import torch
 import torch.nn as nn
 from safetensors import safe_open
 
-from models.safetensors_loader import CheckpointError
+from models.safetensors_loader import CheckpointError, read_json_file
 
 CONFIG_NAME = "adapter_config.json"
 WEIGHTS_NAME = "adapter_model.safetensors"
@@ -57,12 +56,7 @@ class LoraAdapter:
             if not path.is_file() or path.is_symlink():
                 raise CheckpointError(f"{path}: missing (a peft adapter directory holds {CONFIG_NAME} and "
                                       f"{WEIGHTS_NAME})")
-        if config_path.stat().st_size > MAX_CONFIG_BYTES:
-            raise CheckpointError(f"{config_path}: larger than {MAX_CONFIG_BYTES} bytes")
-        try:
-            config = json.loads(config_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise CheckpointError(f"{config_path}: not valid JSON ({error})") from None
+        config = read_json_file(config_path, MAX_CONFIG_BYTES, "adapter config")
         if not isinstance(config, dict):
             raise CheckpointError(f"{config_path}: expected an object")
         self.config_path = config_path

@@ -41,15 +41,20 @@ def _shard_path(directory: Path, name, index_path: Path) -> Path:
     return path
 
 
+def read_json_file(path: Path, max_bytes: int, what: str = "file"):
+    """The parsed JSON of a small untrusted file; CheckpointError naming it when too large or not JSON."""
+    if path.stat().st_size > max_bytes:
+        raise CheckpointError(f"{path}: {what} larger than {max_bytes} bytes")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise CheckpointError(f"{path}: not valid JSON ({error})") from None
+
+
 def read_index(directory: Path) -> tuple[dict[str, str], int | None]:
     """weight_map {key: shard name} and metadata.total_size (None if absent) of a validated index."""
     index_path = directory / INDEX_NAME
-    if index_path.stat().st_size > MAX_INDEX_BYTES:
-        raise CheckpointError(f"{index_path}: index larger than {MAX_INDEX_BYTES} bytes")
-    try:
-        index = json.loads(index_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise CheckpointError(f"{index_path}: not valid JSON ({error})") from None
+    index = read_json_file(index_path, MAX_INDEX_BYTES, "index")
     if not isinstance(index, dict) or not isinstance(index.get("weight_map"), dict):
         raise CheckpointError(f"{index_path}: expected an object with a 'weight_map' object")
     unknown = sorted(set(index) - {"metadata", "weight_map"})

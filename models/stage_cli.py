@@ -25,6 +25,14 @@ STAGE_DEFAULTS = {
 IMAGINE_FRAMES_S = (2.0, 4.0)
 
 
+def overlap_message(train, val) -> str | None:
+    """Why `train` and `val` (scenes with scene_id) may not be used together, or None when disjoint."""
+    overlap = {s.scene_id for s in train} & {s.scene_id for s in val}
+    if not overlap:
+        return None
+    return f"{len(overlap)} scene(s) are in both --scenes and --val, e.g. {sorted(overlap)[0]}"
+
+
 def apply_defaults(args) -> None:
     """Fill --steps/--batch/--lr left unset with the stage's defaults."""
     for key, value in STAGE_DEFAULTS[args.stage].items():
@@ -111,10 +119,9 @@ def run_stage(args) -> int:
     except (SceneFileError, ValueError, CheckpointError) as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
-    overlap = {s.scene_id for s in train} & {s.scene_id for s in val}
+    overlap = overlap_message(train, val)
     if overlap:
-        print(f"awam train: {len(overlap)} scene(s) are in both --scenes and --val, e.g. {sorted(overlap)[0]}",
-              file=sys.stderr)
+        print(f"awam train: {overlap}", file=sys.stderr)
         return 2
     out = Path(args.out)
     state_file = state_path(out)

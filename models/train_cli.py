@@ -111,7 +111,7 @@ def _load(directory: str, limit: int | None, label: str, skip: int = 0):
 
 
 def run(args) -> int:
-    from models.stage_cli import apply_defaults, run_stage
+    from models.stage_cli import apply_defaults, overlap_message, run_stage
 
     if args.stage in WORLD_MODEL_STAGES:
         apply_defaults(args)
@@ -151,10 +151,9 @@ def run(args) -> int:
     except (SceneFileError, ValueError) as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
-    overlap = {s.scene_id for s in train_scenes} & {s.scene_id for s in val_scenes}
+    overlap = overlap_message(train_scenes, val_scenes)
     if overlap:
-        print(f"awam train: {len(overlap)} scene(s) are in both --scenes and --val, e.g. {sorted(overlap)[0]}",
-              file=sys.stderr)
+        print(f"awam train: {overlap}", file=sys.stderr)
         return 2
     from models.ego_mlp import EgoMLPConfig, ego_inputs, predict, train_ego_mlp
 
