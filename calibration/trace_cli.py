@@ -11,7 +11,6 @@ import platform
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 from runtime.trust_cli import trust_kwargs
 from calibration.traces import (COMMON_STAGES, EXIT_STAGES, TraceError, TraceWriter, make_header, make_record,

@@ -31,7 +31,6 @@ import torch.nn.functional as F
 from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
-from models.planner import head_inputs
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
 DEFAULT_BASE = "random-init:tiny:0"

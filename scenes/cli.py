@@ -180,7 +180,7 @@ def _show(args) -> int:
 
 def _score(args) -> int:
     from scenes.evaluator import COLUMNS, EPDMS_COLUMNS, evaluate
-    from scenes.io import iter_scenes, load_scene, scene_paths
+    from scenes.io import load_scene, scene_paths
 
     columns = EPDMS_COLUMNS if args.metric == "epdms" else COLUMNS
 

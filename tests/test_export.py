@@ -6,7 +6,6 @@ directory; the slow parts (export, end-to-end verify) run once and several tests
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys

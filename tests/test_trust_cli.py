@@ -5,7 +5,6 @@ Each case ran into a raw traceback, a corrupt file, or a leftover process before
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
