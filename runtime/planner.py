@@ -98,6 +98,11 @@ def _check_frame(ego_history, command) -> tuple[np.ndarray, np.ndarray]:
     return ego_history, command
 
 
+def _is_number(value) -> bool:
+    """A real number (Python or numpy), not a bool."""
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+
+
 def _check_finite(array: np.ndarray, stage: str, name: str) -> None:
     if not np.all(np.isfinite(array)):
         raise PlanError(f"stage '{stage}' produced a non-finite {name} ({int(np.sum(~np.isfinite(array)))} of "
@@ -269,15 +274,14 @@ class Runtime:
         to_decode = self._exits_to_decode(mode, exit)
         if eta is None:
             eta = self.bundle.eta
-        if isinstance(eta, bool) or not isinstance(eta, (int, float, np.integer, np.floating)):
+        if not _is_number(eta):
             raise PlanError(f"eta must be a number, got {eta!r}")
         eta = float(eta)
         if math.isnan(eta):
             raise PlanError("eta is NaN")
         stop_eta = eta if mode == "adaptive" else math.inf
-        if deadline_ms is not None and (isinstance(deadline_ms, bool)
-                                        or not isinstance(deadline_ms, (int, float, np.integer, np.floating))
-                                        or not (deadline_ms > 0 and math.isfinite(deadline_ms))):
+        if deadline_ms is not None and not (_is_number(deadline_ms) and deadline_ms > 0
+                                            and math.isfinite(deadline_ms)):
             raise PlanError(f"deadline_ms must be a positive finite number, got {deadline_ms!r}")
         ego_history, command = _check_frame(ego_history, command)
         noise = self._noise(seed, noise)

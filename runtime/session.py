@@ -187,9 +187,8 @@ class StageRunner:
         options = session_options(intra_op_threads, inter_op_threads, deterministic, allow_spinning)
         self.sources = session_sources(bundle, self.providers, optimized)
         options.graph_optimization_level = ort_level(self.sources.level)
-        graph_files = {name: spec.file.rel for name, spec in (bundle.optimized or {}).items()} \
-            if self.sources.optimized else {name: spec.file.rel for name, spec in bundle.graphs.items()}
-        self.sessions = {name: _session(graph_files[name], source, options, self.providers)
+        specs = bundle.optimized if self.sources.optimized else bundle.graphs  # for the file names in errors
+        self.sessions = {name: _session(specs[name].file.rel, source, options, self.providers)
                          for name, source in self.sources.sources.items()}
         self.store = ValueStore(self.device)
         for stage in self.stages.values():
