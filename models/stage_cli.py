@@ -18,7 +18,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 STAGE_DEFAULTS = {
-    "heads": {"steps": 3000, "batch": 64, "lr": 5e-4},
     "autoencoder": {"steps": 3000, "batch": 32, "lr": 2e-3},
     "video": {"steps": 2000, "batch": 32, "lr": 5e-4},
 }

@@ -114,9 +114,7 @@ def run(args) -> int:
     from models.stage_cli import apply_defaults, overlap_message, run_stage
 
     if args.stage in WORLD_MODEL_STAGES:
-        apply_defaults(args)
-    else:
-        args.batch = 64 if args.batch is None else args.batch  # --steps None: the stage config's (3000 / 200)
+        apply_defaults(args)  # the other stages leave --steps/--batch/--lr unset to their config's defaults
     try:
         _check(args)
     except ValueError as exc:
@@ -196,7 +194,8 @@ def run(args) -> int:
         log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
     else:
         before = None
-        tc = TrainConfig(batch=args.batch, seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+        tc = TrainConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                         **({"batch": args.batch} if args.batch else {}),
                          **({"steps": args.steps} if args.steps else {}),
                          head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
                          final_scorer_steps=args.final_scorer_steps)
