@@ -35,7 +35,7 @@ class PrologueState:
     """Embedded text context [1, text_len, D]."""
     cos: torch.Tensor
     sin: torch.Tensor
-    """RoPE tables [L, head_dim / 2]."""
+    """RoPE per-element tables [L, 1, head_dim] (models.rope.pair_tables)."""
     grid: tuple[int, int, int]
     """Token grid (F_lat, H/32, W/32)."""
 

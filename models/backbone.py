@@ -3,8 +3,9 @@
 Shapes: B batch, L = F*H'*W' video tokens (frame-major), D = dim, n heads of width d = D/n.
 Differences from the official code that do not change the numbers it computes:
 - compact time modulation: the per-token timestep takes only two values (0 for the n_first tokens of the
-  first latent frame, t* for the rest), so the embeddings are two rows e [2, D] and e0 [2, 6, D] and every
-  block modulates the first n_first tokens with row 0 and the rest with row 1 (split + concat, L static);
+  first latent frame, t* for the rest), so the embeddings are two rows e [2, D] and e0 [2, 6, D]. Every
+  block adds its modulation to the two rows and gathers, per token, the row it reads (`token_rows`): the
+  same (modulation + e0) value per element as the official per-token form, 1 + scale included;
 - RoPE with real fp32 cos/sin tables on interleaved pairs (see models/rope.py);
 - the sinusoid in fp32 with an exact angle reduction (see models/timestep.py);
 - attention is F.scaled_dot_product_attention, unmasked (the model needs no masks).
@@ -17,19 +18,33 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models.config import BackboneConfig
-from models.rope import apply_rope, rope_tables
+from models.rope import apply_rope, pair_tables, rope_tables
 from models.timestep import sinusoidal_embedding
 
 
-def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor, n_first: int) -> torch.Tensor:
-    """x [B, L, D] * (1 + scale) + shift with row 0 of shift/scale [2, D] on the first n_first tokens."""
-    return torch.cat([x[:, :n_first] * (1 + scale[0]) + shift[0],
-                      x[:, n_first:] * (1 + scale[1]) + shift[1]], dim=1)
+def first_frame_index(n_first: int, length: int, device=None) -> torch.Tensor:
+    """int64 [length]: the time row each token reads, 0 for the n_first first-frame tokens, 1 for the rest."""
+    return (torch.arange(length, device=device) >= n_first).long()
 
 
-def gate(x: torch.Tensor, g: torch.Tensor, n_first: int) -> torch.Tensor:
-    """x [B, L, D] * g with row 0 of g [2, D] on the first n_first tokens."""
-    return torch.cat([x[:, :n_first] * g[0], x[:, n_first:] * g[1]], dim=1)
+def token_rows(modulation: torch.Tensor, rows: torch.Tensor, n_first: int, length: int,
+               scale_chunks: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+    """Per-token modulation chunks: modulation [1, k, D] + rows [2, k, D], 1 added to the chunks in
+    scale_chunks, row 0 for the n_first first tokens and row 1 for the rest -> k tensors [L, D]
+    (per-sample rows [2, B, 1, k, D] -> [B, L, D]), broadcasting against x [B, L, D].
+
+    The values are the official per-token (modulation + e0).chunk(k) with 1 + scale: the same sums, the 1
+    added to the same sum elementwise (x + 0 = x on the other chunks). The chunk axis goes first so that
+    the graph gathers whole rows and splits contiguous blocks (Add, Add, Gather, Split per block)."""
+    k = modulation.shape[-2]
+    if rows.dim() == 3:  # [2, k, D] -> [k, 2, D]
+        table = modulation.transpose(0, 1) + rows.transpose(0, 1)
+    else:  # per sample [2, B, 1, k, D] -> [k, B, 2, D]
+        table = modulation.transpose(0, 1)[:, None] + rows.squeeze(2).permute(2, 1, 0, 3)
+    one = torch.tensor([1.0 if i in scale_chunks else 0.0 for i in range(k)], dtype=table.dtype,
+                       device=table.device).reshape(k, *[1] * (table.dim() - 1))
+    table = (table + one).index_select(-2, first_frame_index(n_first, length, table.device))
+    return table.unbind(0)
 
 
 class RMSNorm(nn.Module):
@@ -90,13 +105,14 @@ class WanBlock(nn.Module):
 
     def forward(self, x, e0, n_first, context, cos, sin):
         """x [B, L, D] fp32, e0 [2, 6, D] (or per sample [2, B, 1, 6, D]), context [B, text_len, D],
-        cos/sin [L, d/2] -> x [B, L, D]."""
-        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(-2)
-        h = modulate(self.norm1(x), shift_sa, scale_sa, n_first)
-        x = x + gate(self.self_attn(h, h, cos, sin), gate_sa, n_first)
+        cos/sin [L, 1, d] (models.rope.pair_tables) -> x [B, L, D]."""
+        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = token_rows(
+            self.modulation, e0, n_first, x.shape[1], scale_chunks=(1, 4))  # scale chunks carry 1 + scale
+        h = self.norm1(x) * scale_sa + shift_sa
+        x = x + self.self_attn(h, h, cos, sin) * gate_sa
         x = x + self.cross_attn(self.norm3(x), context)
-        h = modulate(self.norm2(x), shift_ff, scale_ff, n_first)
-        return x + gate(self.ffn(h), gate_ff, n_first)
+        h = self.norm2(x) * scale_ff + shift_ff
+        return x + self.ffn(h) * gate_ff
 
 
 class VideoHead(nn.Module):
@@ -110,8 +126,8 @@ class VideoHead(nn.Module):
 
     def forward(self, x: torch.Tensor, e: torch.Tensor, n_first: int) -> torch.Tensor:
         """x [B, L, D], e [2, D] -> [B, L, 192] (channels ordered (pt, ph, pw, c), c fastest)."""
-        shift, scale = (self.modulation + e.unsqueeze(-2)).unbind(-2)  # each [2, D] (or [2, B, 1, D])
-        return self.head(modulate(self.norm(x), shift, scale, n_first))
+        shift, scale = token_rows(self.modulation, e.unsqueeze(-2), n_first, x.shape[1], scale_chunks=(1,))
+        return self.head(self.norm(x) * scale + shift)
 
 
 class WanBackbone(nn.Module):
@@ -179,8 +195,9 @@ class WanBackbone(nn.Module):
         return x.flatten(2).transpose(1, 2), grid
 
     def rope(self, grid: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """RoPE (cos, sin) tables float32 [L, head_dim/2] for a token grid, on the model's device."""
-        cos, sin = rope_tables(grid, self.cfg.head_dim, self.cfg.rope_max_positions)
+        """RoPE (cos, sin) per-element tables float32 [L, 1, head_dim] (models.rope.pair_tables) for a token
+        grid, on the model's device."""
+        cos, sin = pair_tables(*rope_tables(grid, self.cfg.head_dim, self.cfg.rope_max_positions))
         device = self.patch_embedding.weight.device
         return cos.to(device), sin.to(device)
 

@@ -6,6 +6,12 @@ frame axis and 2*(d//6) each for rows and columns (44/42/42 for d = 128). Pair m
 elements rotates by p * 10000^(-2j/k), j the pair's index inside its group, p the token's 0-based position
 on that axis. Tables are built with float64 angles in numpy and cast to fp32, outside any graph;
 `apply_rope` uses real fp32 ops only, so it exports to ONNX.
+
+`apply_rope` takes the angle tables spread to one entry per element (`pair_tables`): x * cos + swap(x) * sin,
+swap exchanging the two elements of every pair and sin carrying the pair's sign (-sin on the first element).
+Per element this is the same two products and one sum as x0 cos - x1 sin / x0 sin + x1 cos (a - b = a + (-b)
+and a + b = b + a hold exactly in IEEE arithmetic), so the numbers do not change; the graph gets
+one MatMul, two Mul and one Add instead of a pair reshape, split, stack and flatten (issue 12).
 """
 from __future__ import annotations
 
@@ -48,13 +54,25 @@ def rope_tables(grid: tuple[int, int, int], head_dim: int,
             torch.from_numpy(np.sin(angles).astype(np.float32)))
 
 
+def pair_tables(cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Angle tables [L, d/2] -> per-element tables [L, 1, d] for `apply_rope` (the 1 broadcasts over heads):
+    cos repeated on both elements of a pair, sin negated on the first (-sin, +sin)."""
+    return (torch.stack([cos, cos], dim=-1).flatten(-2)[:, None],
+            torch.stack([-sin, sin], dim=-1).flatten(-2)[:, None])
+
+
+def pair_swap(head_dim: int, dtype: torch.dtype, device=None) -> torch.Tensor:
+    """[d, d] permutation matrix: x @ P exchanges the two elements of every pair (x[2m] <-> x[2m+1])."""
+    swap = [i ^ 1 for i in range(head_dim)]
+    return torch.eye(head_dim, dtype=dtype, device=device)[swap]
+
+
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate interleaved pairs of x [B, L, n_heads, d] by the tables [L, d/2]; returns [B, L, n_heads, d].
+    """Rotate interleaved pairs of x [B, L, n_heads, d] by the `pair_tables` [L, 1, d]; returns [B, L, n_heads, d].
 
     out[2m] = x[2m] cos - x[2m+1] sin, out[2m+1] = x[2m] sin + x[2m+1] cos.
+    The pair swap is a matmul with a permutation matrix: exact for finite x (one product by 1 per output,
+    the rest are zeros), and one MatMul in the graph, several times faster in onnxruntime than a Gather on
+    the last axis.
     """
-    pairs = x.unflatten(-1, (-1, 2))
-    x0, x1 = pairs[..., 0], pairs[..., 1]
-    cos = cos[None, :, None, :]
-    sin = sin[None, :, None, :]
-    return torch.stack([x0 * cos - x1 * sin, x0 * sin + x1 * cos], dim=-1).flatten(-2)
+    return x * cos + (x @ pair_swap(x.shape[-1], x.dtype, x.device)) * sin

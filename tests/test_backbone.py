@@ -2,6 +2,7 @@
 compact modulation against the per-token official form, resume equality, shapes, determinism."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import torch
 from models.backbone import WanBackbone
 from tests.reference import reference_table
 from models.config import tiny, wan22_ti2v_5b
-from models.rope import apply_rope, axis_widths, rope_tables
+from models.rope import apply_rope, axis_widths, pair_tables, rope_tables
 from models.timestep import flow_unipc_timesteps, sinusoidal_embedding, sinusoidal_embedding_float64
 
 REFERENCE = reference_table("wan22_ti2v5b_dit_state_dict.tsv")
@@ -89,7 +90,7 @@ def test_rope_matches_official_complex_float64(head_dim, grid):
     x = torch.randn(1, length, 2, head_dim, generator=gen)
     cos, sin = rope_tables(grid, head_dim)
     assert cos.dtype == torch.float32 and cos.shape == (length, head_dim // 2)
-    ours = apply_rope(x, cos, sin)
+    ours = apply_rope(x, *pair_tables(cos, sin))
     reference = official_rope_apply(x, grid, head_dim)
     assert (ours - reference).abs().max().item() < 2e-6
     assert (ours - x).abs().max().item() > 0.1  # it does rotate
@@ -174,6 +175,34 @@ def test_compact_modulation_equals_per_token_official_form(tiny_model):
         assert (tiny_model.head(ours, e, n_first) - head_ref).abs().max().item() < 1e-5
 
 
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 5e-6), (torch.float64, 5e-14)])
+def test_block_and_head_equal_the_official_per_token_form_on_the_same_rows(tiny_model, dtype, tol):
+    """With each token's row of the compact e0 (or of the per-sample rows) copied out, the official
+    per-token modulation gives the block's and the head's numbers: the gathered rows, the 1 added to the
+    scale chunk and the matmul pair swap of RoPE change no value (they are in fact bit-identical here)."""
+    cfg = tiny()
+    model = copy.deepcopy(tiny_model).to(dtype)
+    latent, context = tiny_inputs(cfg, batch=2)
+    with torch.no_grad():
+        x, grid = model.patchify(latent.to(dtype))
+        n_first, length = grid[1] * grid[2], x.shape[1]
+        ctx = model.embed_text(context.to(dtype))
+        cos, sin = (t.to(dtype) for t in model.rope(grid))
+        row = (torch.arange(length) >= n_first).long()  # the official per-token timestep: 0, then t*
+        e, e0 = (t.to(dtype) for t in tiny_model.time_rows(870.0))  # [2, D], [2, 6, D]
+        e_s, e0_s = (t.to(dtype) for t in tiny_model.time_rows_per_sample(torch.tensor([870.0, 300.0])))
+        cases = [(e, e0, e[row][None].expand(2, -1, -1), e0[row][None].expand(2, -1, -1, -1)),
+                 (e_s, e0_s, e_s[:, :, 0][row].transpose(0, 1), e0_s[:, :, 0][row].transpose(0, 1))]
+        for e_rows, e0_rows, e_tok, e0_tok in cases:  # e_tok [B, L, D], e0_tok [B, L, 6, D]
+            block = model.blocks[3]
+            ours = block(x, e0_rows, n_first, ctx, cos, sin)
+            assert (ours - official_block(block, x, e0_tok, ctx, cos, sin)).abs().max().item() <= tol
+            m = model.head.modulation[None] + e_tok[:, :, None, :]
+            head_ref = model.head.head(model.head.norm(ours) * (1 + m[:, :, 1]) + m[:, :, 0])
+            assert (model.head(ours, e_rows, n_first) - head_ref).abs().max().item() <= tol
+            assert ours.dtype == dtype and (ours - x).abs().max().item() > 1e-3
+
+
 def test_text_context_is_zero_padded_before_the_mlp(tiny_model):
     cfg = tiny().backbone
     context = torch.randn(1, 5, cfg.text_dim)
@@ -245,7 +274,7 @@ def test_forward_shapes_dtype_and_determinism(tiny_model):
     assert torch.isfinite(velocity).all() and velocity.abs().max() > 0
     assert torch.equal(velocity, again) and torch.equal(velocity, by_parts)
     assert e.shape == (2, cfg.backbone.dim) and e0.shape == (2, 6, cfg.backbone.dim)
-    assert cos.shape == (x.shape[1], cfg.backbone.head_dim // 2)
+    assert cos.shape == (x.shape[1], 1, cfg.backbone.head_dim)
     torch.manual_seed(0)
     rebuilt = WanBackbone(cfg.backbone)
     assert all(torch.equal(a, b) for (k, a), (_, b) in zip(rebuilt.state_dict().items(),

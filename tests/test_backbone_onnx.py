@@ -66,3 +66,36 @@ def test_exported_sinusoid_keeps_fp32_exactness(tmp_path):
     session = export(Sinusoid(), (torch.zeros(len(t)),), tmp_path / "sinusoid.onnx", ["t"])
     got = session.run(None, {"t": t})[0]
     assert np.abs(got - sinusoidal_embedding_float64(t.astype(np.float64), 256)).max() < 1e-6
+
+
+def test_segment_graph_after_onnxruntime_fusions_has_no_modulation_or_rope_shuffles(tmp_path):
+    """Issue 12: the per-token rows are one Gather + one Split per block (no first-frame split/concat, no
+    per-row Squeeze/Split chains) and RoPE is a pair-swap MatMul (no pair unflatten/stack), so after
+    onnxruntime's own graph optimisation a block is at most 95 nodes (143 before) with no Concat,
+    Unsqueeze or Sub left. Counts only; the numbers are pinned by test_segment_exports_and_matches_pytorch."""
+    import collections
+
+    import onnx
+
+    cfg = tiny()
+    torch.manual_seed(0)
+    model = WanBackbone(cfg.backbone).eval()
+    h, w = cfg.camera.latent_hw
+    latent = torch.zeros(1, cfg.backbone.in_dim, cfg.camera.latent_frames, h, w)
+    blocks = 2
+    with torch.no_grad():
+        x, grid = model.patchify(latent)
+        _, e0 = model.time_rows(cfg.noise.timestep)
+        context = torch.zeros(1, cfg.backbone.text_len, cfg.backbone.dim)
+        cos, sin = model.rope(grid)
+    inputs = dict(x=x, e0=e0, context=context, cos=cos, sin=sin)
+    export(Segment(model, 0, blocks, grid[1] * grid[2]), tuple(inputs.values()), tmp_path / "s.onnx", list(inputs))
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # what bundles save
+    options.optimized_model_filepath = str(tmp_path / "s.opt.onnx")
+    ort.InferenceSession(str(tmp_path / "s.onnx"), options, providers=["CPUExecutionProvider"])
+    ops = collections.Counter(n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node)
+    assert sum(ops.values()) <= 95 * blocks, ops
+    assert ops["Concat"] == ops["Unsqueeze"] == ops["Sub"] == 0, ops
+    assert ops["Gather"] == ops["Split"] == blocks, ops
+    assert ops["MatMul"] == 4 * blocks, ops  # per block: 2 attention products (1 more is fused) + 2 RoPE swaps
