@@ -14,7 +14,8 @@ exporters give checker-clean, standard-domain opset-18 graphs of the same accura
 took 867 s for the 17 tiny graphs against 107 s for the tracer (each DDIM-unrolled head: 55-150 s against
 8-14 s). The tracer's two quirks are repaired here: outputs that constant folding turned into
 initializers get an Identity with the contract name, and inputs the computation never reads (a head's
-noise_steps when ddim_eta = 0) are put back, so every graph of a kind has the contract signature.
+noise_steps when ddim_eta = 0) are put back, so every graph of a kind has the contract signature. The
+tracer's tanh-GELU is rewritten into the equivalent form onnxruntime fuses (export/gelu_form.py).
 """
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ import warnings
 from pathlib import Path
 
 import onnx
+
+from export.gelu_form import fusable_tanh_gelu
 
 DEFAULT_OPSET = 18
 PROTOBUF_LIMIT_BYTES = 2 * 1024**3
@@ -119,6 +122,7 @@ def export_graph(module, example_inputs: dict, output_names: list[str], path: Pa
     reference = reference if isinstance(reference, tuple) else (reference,)
     _name_constant_outputs(proto, list(output_names))
     _restore_unused_inputs(proto, example_inputs, axes)
+    fusable_tanh_gelu(proto)
     _set_output_shapes(proto, dict(zip(output_names, reference)), axes)
     weight_bytes = sum(_tensor_bytes(t) for t in proto.graph.initializer)
     use_external = external == "always" or (external == "auto" and weight_bytes > external_threshold_bytes)

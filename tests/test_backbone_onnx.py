@@ -70,32 +70,69 @@ def test_exported_sinusoid_keeps_fp32_exactness(tmp_path):
 
 def test_segment_graph_after_onnxruntime_fusions_has_no_modulation_or_rope_shuffles(tmp_path):
     """Issue 12: the per-token rows are one Gather + one Split per block (no first-frame split/concat, no
-    per-row Squeeze/Split chains) and RoPE is a pair-swap MatMul (no pair unflatten/stack), so after
-    onnxruntime's own graph optimisation a block is at most 95 nodes (143 before) with no Concat,
-    Unsqueeze or Sub left. Counts only; the numbers are pinned by test_segment_exports_and_matches_pytorch."""
+    per-row Squeeze/Split chains), RoPE is a pair-swap MatMul (no pair unflatten/stack) and the exporter
+    writes the FFN's tanh-GELU in the form onnxruntime fuses, so after onnxruntime's own graph optimisation
+    a block is at most 85 nodes (143 before) with one FastGelu and no Concat, Unsqueeze, Sub or Tanh left.
+    Counts only; the numbers are pinned by test_segment_exports_and_matches_pytorch and awam verify."""
     import collections
 
     import onnx
+
+    from export.onnx_export import export_graph
 
     cfg = tiny()
     torch.manual_seed(0)
     model = WanBackbone(cfg.backbone).eval()
     h, w = cfg.camera.latent_hw
-    latent = torch.zeros(1, cfg.backbone.in_dim, cfg.camera.latent_frames, h, w)
+    latent = torch.randn(1, cfg.backbone.in_dim, cfg.camera.latent_frames, h, w, generator=torch.Generator().manual_seed(3))
     blocks = 2
     with torch.no_grad():
         x, grid = model.patchify(latent)
         _, e0 = model.time_rows(cfg.noise.timestep)
-        context = torch.zeros(1, cfg.backbone.text_len, cfg.backbone.dim)
+        context = torch.randn(1, cfg.backbone.text_len, cfg.backbone.dim, generator=torch.Generator().manual_seed(4))
         cos, sin = model.rope(grid)
     inputs = dict(x=x, e0=e0, context=context, cos=cos, sin=sin)
-    export(Segment(model, 0, blocks, grid[1] * grid[2]), tuple(inputs.values()), tmp_path / "s.onnx", list(inputs))
+    segment = Segment(model, 0, blocks, grid[1] * grid[2])
+    with torch.no_grad():
+        expected = segment(*inputs.values()).numpy()
+    export_graph(segment, inputs, ["out"], tmp_path / "s.onnx")
     options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # what bundles save
     options.optimized_model_filepath = str(tmp_path / "s.opt.onnx")
-    ort.InferenceSession(str(tmp_path / "s.onnx"), options, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(str(tmp_path / "s.onnx"), options, providers=["CPUExecutionProvider"])
+    got = session.run(None, {k: v.numpy() for k, v in inputs.items()})[0]
+    assert np.abs(got - expected).max() < 1e-4
     ops = collections.Counter(n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node)
-    assert sum(ops.values()) <= 95 * blocks, ops
-    assert ops["Concat"] == ops["Unsqueeze"] == ops["Sub"] == 0, ops
-    assert ops["Gather"] == ops["Split"] == blocks, ops
+    assert sum(ops.values()) <= 85 * blocks, ops
+    assert ops["Concat"] == ops["Unsqueeze"] == ops["Sub"] == ops["Tanh"] == 0, ops
+    assert ops["Gather"] == ops["Split"] == ops["FastGelu"] == blocks, ops
     assert ops["MatMul"] == 4 * blocks, ops  # per block: 2 attention products (1 more is fused) + 2 RoPE swaps
+
+
+def test_exporter_writes_tanh_gelu_in_the_form_onnxruntime_fuses_and_leaves_exact_gelu(tmp_path):
+    """export_graph rewrites the tracer's nine-op tanh-GELU to Pow(x, 3) ... (x * 0.5) * (1 + tanh): still
+    standard opset-18 ops in the file, one FastGelu after onnxruntime's fusions, the PyTorch numbers; the
+    exact (erf) GELU is not touched."""
+    import collections
+
+    import onnx
+
+    from export.onnx_export import export_graph
+
+    x = torch.linspace(-6, 6, 3 * 64).reshape(3, 64)
+    for approximate, expect_pow in (("tanh", 1), ("none", 0)):
+        path = tmp_path / f"gelu_{approximate}.onnx"
+        module = torch.nn.Sequential(torch.nn.Linear(64, 64), torch.nn.GELU(approximate=approximate),
+                                     torch.nn.Linear(64, 8)).eval()  # (a fused node cannot be a graph output)
+        export_graph(module, {"x": x}, ["y"], path)  # runs the bundle's graph contract check
+        ops = collections.Counter(n.op_type for n in onnx.load(str(path)).graph.node)
+        assert ops["Pow"] == expect_pow, ops
+        options = ort.SessionOptions()
+        options.optimized_model_filepath = str(tmp_path / f"gelu_{approximate}.opt.onnx")
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        fused = collections.Counter(n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node)
+        assert fused["FastGelu"] == expect_pow and fused["Tanh"] == 0, fused
+        with torch.no_grad():
+            expected = module(x).numpy()
+        assert np.abs(session.run(None, {"x": x.numpy()})[0] - expected).max() < 2e-6
