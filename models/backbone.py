@@ -4,14 +4,17 @@ Shapes: B batch, L = F*H'*W' video tokens (frame-major), D = dim, n heads of wid
 Differences from the official code that do not change the numbers it computes:
 - compact time modulation: the per-token timestep takes only two values (0 for the n_first tokens of the
   first latent frame, t* for the rest), so the embeddings are two rows e [2, D] and e0 [2, 6, D]. Every
-  block adds its modulation to the two rows and gathers, per token, the row it reads (`token_rows`): the
-  same (modulation + e0) value per element as the official per-token form, 1 + scale included;
+  block adds its modulation to the two rows, picks the row of each latent frame and broadcasts it over
+  the frame's tokens (`token_rows`, `modulated`): the same (modulation + e0) value per element as the
+  official per-token form, 1 + scale included, and no split/concat of the first frame in the graph;
 - RoPE with real fp32 cos/sin tables on interleaved pairs (see models/rope.py);
 - the sinusoid in fp32 with an exact angle reduction (see models/timestep.py);
 - attention is F.scaled_dot_product_attention, unmasked (the model needs no masks).
 The residual stream, modulation, gates and head are float32.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -22,20 +25,22 @@ from models.rope import apply_rope, pair_tables, rope_tables
 from models.timestep import sinusoidal_embedding
 
 
-def first_frame_index(n_first: int, length: int, device=None) -> torch.Tensor:
-    """int64 [length]: the time row each token reads, 0 for the n_first first-frame tokens, 1 for the rest."""
-    return (torch.arange(length, device=device) >= n_first).long()
+def group_rows(n_first: int, length: int, device=None) -> torch.Tensor:
+    """int64 [G]: the time row (0 for the n_first first tokens, 1 for the rest) of each of the G groups of
+    gcd(n_first, length) consecutive tokens (a latent frame when n_first is one frame; G = 1 for 0 or L)."""
+    return (torch.arange(0, length, math.gcd(n_first, length), device=device) >= n_first).long()
 
 
 def token_rows(modulation: torch.Tensor, rows: torch.Tensor, n_first: int, length: int,
                scale_chunks: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
-    """Per-token modulation chunks: modulation [1, k, D] + rows [2, k, D], 1 added to the chunks in
-    scale_chunks, row 0 for the n_first first tokens and row 1 for the rest -> k tensors [L, D]
-    (per-sample rows [2, B, 1, k, D] -> [B, L, D]), broadcasting against x [B, L, D].
+    """Per-group modulation chunks: modulation [1, k, D] + rows [2, k, D], 1 added to the chunks in
+    scale_chunks, row 0 for the n_first first tokens and row 1 for the rest -> k tensors [G, 1, D]
+    (per-sample rows [2, B, 1, k, D] -> [B, G, 1, D]) broadcasting against x viewed [B, G, L/G, D]
+    (`group_rows`, `modulated`).
 
     The values are the official per-token (modulation + e0).chunk(k) with 1 + scale: the same sums, the 1
     added to the same sum elementwise (x + 0 = x on the other chunks). The chunk axis goes first so that
-    the graph gathers whole rows and splits contiguous blocks (Add, Add, Gather, Split per block)."""
+    the graph gathers G rows (not L) and splits contiguous blocks: Add, Add, Gather, Split per block."""
     k = modulation.shape[-2]
     if rows.dim() == 3:  # [2, k, D] -> [k, 2, D]
         table = modulation.transpose(0, 1) + rows.transpose(0, 1)
@@ -43,8 +48,15 @@ def token_rows(modulation: torch.Tensor, rows: torch.Tensor, n_first: int, lengt
         table = modulation.transpose(0, 1)[:, None] + rows.squeeze(2).permute(2, 1, 0, 3)
     one = torch.tensor([1.0 if i in scale_chunks else 0.0 for i in range(k)], dtype=table.dtype,
                        device=table.device).reshape(k, *[1] * (table.dim() - 1))
-    table = (table + one).index_select(-2, first_frame_index(n_first, length, table.device))
-    return table.unbind(0)
+    return (table + one).index_select(-2, group_rows(n_first, length, table.device)).unsqueeze(-2).unbind(0)
+
+
+def modulated(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
+    """x [B, L, D] * scale (+ shift), the [G, 1, D] / [B, G, 1, D] chunks of `token_rows` broadcast over
+    the token groups -> [B, L, D]."""
+    grouped = x.unflatten(1, (scale.shape[-3], -1))
+    out = grouped * scale if shift is None else grouped * scale + shift
+    return out.flatten(1, 2)
 
 
 class RMSNorm(nn.Module):
@@ -108,11 +120,11 @@ class WanBlock(nn.Module):
         cos/sin [L, 1, d] (models.rope.pair_tables) -> x [B, L, D]."""
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = token_rows(
             self.modulation, e0, n_first, x.shape[1], scale_chunks=(1, 4))  # scale chunks carry 1 + scale
-        h = self.norm1(x) * scale_sa + shift_sa
-        x = x + self.self_attn(h, h, cos, sin) * gate_sa
+        h = modulated(self.norm1(x), scale_sa, shift_sa)
+        x = x + modulated(self.self_attn(h, h, cos, sin), gate_sa)
         x = x + self.cross_attn(self.norm3(x), context)
-        h = self.norm2(x) * scale_ff + shift_ff
-        return x + self.ffn(h) * gate_ff
+        h = modulated(self.norm2(x), scale_ff, shift_ff)
+        return x + modulated(self.ffn(h), gate_ff)
 
 
 class VideoHead(nn.Module):
@@ -127,7 +139,7 @@ class VideoHead(nn.Module):
     def forward(self, x: torch.Tensor, e: torch.Tensor, n_first: int) -> torch.Tensor:
         """x [B, L, D], e [2, D] -> [B, L, 192] (channels ordered (pt, ph, pw, c), c fastest)."""
         shift, scale = token_rows(self.modulation, e.unsqueeze(-2), n_first, x.shape[1], scale_chunks=(1,))
-        return self.head(self.norm(x) * scale + shift)
+        return self.head(modulated(self.norm(x), scale, shift))
 
 
 class WanBackbone(nn.Module):

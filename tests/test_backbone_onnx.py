@@ -69,11 +69,11 @@ def test_exported_sinusoid_keeps_fp32_exactness(tmp_path):
 
 
 def test_segment_graph_after_onnxruntime_fusions_has_no_modulation_or_rope_shuffles(tmp_path):
-    """Issue 12: the per-token rows are one Gather + one Split per block (no first-frame split/concat, no
-    per-row Squeeze/Split chains), RoPE is a pair-swap MatMul (no pair unflatten/stack) and the exporter
-    writes the FFN's tanh-GELU in the form onnxruntime fuses, so after onnxruntime's own graph optimisation
-    a block is at most 85 nodes (143 before) with one FastGelu and no Concat, Unsqueeze, Sub or Tanh left.
-    Counts only; the numbers are pinned by test_segment_exports_and_matches_pytorch and awam verify."""
+    """Issue 12: the time rows are one Gather of one row per latent frame + one Split per block (no
+    first-frame split/concat, no per-row Squeeze/Split chains, no [6, L, D] per-token table), RoPE is a
+    pair-swap MatMul (no pair unflatten/stack) and the exporter writes the FFN's tanh-GELU in the form
+    onnxruntime fuses, so after onnxruntime's own graph optimisation a block is at most 92 nodes (143
+    before, most of the rest free Reshape/Squeeze views) with one FastGelu and no Concat, Sub or Tanh."""
     import collections
 
     import onnx
@@ -103,10 +103,14 @@ def test_segment_graph_after_onnxruntime_fusions_has_no_modulation_or_rope_shuff
     session = ort.InferenceSession(str(tmp_path / "s.onnx"), options, providers=["CPUExecutionProvider"])
     got = session.run(None, {k: v.numpy() for k, v in inputs.items()})[0]
     assert np.abs(got - expected).max() < 1e-4
-    ops = collections.Counter(n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node)
-    assert sum(ops.values()) <= 85 * blocks, ops
-    assert ops["Concat"] == ops["Unsqueeze"] == ops["Sub"] == ops["Tanh"] == 0, ops
+    optimized = onnx.shape_inference.infer_shapes(onnx.load(options.optimized_model_filepath))
+    ops = collections.Counter(n.op_type for n in optimized.graph.node)
+    assert sum(ops.values()) <= 92 * blocks, ops
+    assert ops["Concat"] == ops["Sub"] == ops["Tanh"] == 0, ops
     assert ops["Gather"] == ops["Split"] == ops["FastGelu"] == blocks, ops
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in optimized.graph.value_info}
+    gathered = [shapes.get(n.output[0]) for n in optimized.graph.node if n.op_type == "Gather"]
+    assert gathered == [[6, cfg.camera.latent_frames, cfg.backbone.dim]] * blocks, gathered  # a row per frame
     assert ops["MatMul"] == 4 * blocks, ops  # per block: 2 attention products (1 more is fused) + 2 RoPE swaps
 
 
