@@ -15,6 +15,8 @@ one MatMul, two Mul and one Add instead of a pair reshape, split, stack and flat
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -61,10 +63,15 @@ def pair_tables(cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, tor
             torch.stack([-sin, sin], dim=-1).flatten(-2)[:, None])
 
 
+@functools.lru_cache(maxsize=None)
+def _pair_swap_fp32(head_dim: int) -> torch.Tensor:
+    return torch.from_numpy(np.eye(head_dim, dtype=np.float32)[[i ^ 1 for i in range(head_dim)]])
+
+
 def pair_swap(head_dim: int, dtype: torch.dtype, device=None) -> torch.Tensor:
-    """[d, d] permutation matrix: x @ P exchanges the two elements of every pair (x[2m] <-> x[2m+1])."""
-    swap = [i ^ 1 for i in range(head_dim)]
-    return torch.eye(head_dim, dtype=dtype, device=device)[swap]
+    """[d, d] permutation matrix: x @ P exchanges the two elements of every pair (x[2m] <-> x[2m+1]).
+    Built once per width from numpy, so an exported graph holds it as one constant."""
+    return _pair_swap_fp32(head_dim).to(dtype=dtype, device=device)
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
