@@ -64,14 +64,12 @@ def pair_tables(cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, tor
 
 
 @functools.lru_cache(maxsize=None)
-def _pair_swap_fp32(head_dim: int) -> torch.Tensor:
-    return torch.from_numpy(np.eye(head_dim, dtype=np.float32)[[i ^ 1 for i in range(head_dim)]])
-
-
 def pair_swap(head_dim: int, dtype: torch.dtype, device=None) -> torch.Tensor:
     """[d, d] permutation matrix: x @ P exchanges the two elements of every pair (x[2m] <-> x[2m+1]).
-    Built once per width from numpy, so an exported graph holds it as one constant."""
-    return _pair_swap_fp32(head_dim).to(dtype=dtype, device=device)
+    Built once per (width, dtype, device) from numpy, so an exported graph holds it as one constant and
+    no attention call copies it; read-only (shared)."""
+    swap = [i ^ 1 for i in range(head_dim)]
+    return torch.from_numpy(np.eye(head_dim, dtype=np.float32)[swap]).to(dtype=dtype, device=device)
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
