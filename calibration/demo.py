@@ -1,11 +1,15 @@
 """`awam demo`: the main job, end to end on the embedded default model and the committed fixture scenes.
 
 export -> verify (PyTorch vs onnxruntime, then fixtures with the runtime alone) -> trace every exit on the
-scenes -> calibrate eta for a latency budget -> plan every scene with the chosen eta, checking each plan
-against the offline replay. Writes into OUT: the bundle, traces.jsonl, calibration.json, frontier.png,
-exit_histogram.png and plans.png (camera + bird's-eye view with every attempted exit's trajectory,
-coloured by its true score). The default budget is the mean latency of the fixed-B15 policy measured in
-this run, so the demo asks the same question on any machine.
+calibration scenes and on the demo scenes -> calibrate eta for a latency budget on the calibration scenes
+-> plan every demo scene with the chosen eta, checking each plan against the offline replay. The
+calibration scenes (default 300) are generated here (`awam scenes generate --split val --seed 1`, kept in
+OUT/calibration_scenes for a rerun): seeds no training or model-selection run used, so eta is not chosen
+on the 24 scenes it is then judged on. Writes into OUT: the bundle, calibration_traces.jsonl,
+traces.jsonl, calibration.json, frontier.png, exit_histogram.png and plans.png (camera + bird's-eye view
+with every attempted exit's trajectory, coloured by its true score). The default budget is the mean
+latency of the fixed-B15 policy on the calibration scenes measured in this run, so the demo asks the same
+question on any machine.
 
 Each step runs the same code as its own subcommand (`awam export`, `verify`, `trace`, `calibrate`), in
 this process. Signatures: the demo makes a throwaway key pair OUT/keys/demo.key, demo.pub (kept for a
@@ -24,6 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 FIXTURE_SCENES = REPO / "scenes" / "fixtures"
 RANDOM_INIT_MODEL = "random-init:tiny:0"
 PICTURE_SCENES = 4
+CALIBRATION_SPLIT, CALIBRATION_SEED = "val", 1
+"""Seeds of the demo's calibration scenes: the val split at base seed 1 (training used train/0, model
+selection and the model card val/0)."""
 
 
 def default_model() -> tuple[str, bool]:
@@ -45,6 +52,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="latency budget (default: the fixed-B15 policy's mean latency measured here)")
     parser.add_argument("--stat", default="mean", choices=("mean", "p50", "p90", "p95", "p99"),
                         help="latency statistic the budget bounds (default: mean)")
+    parser.add_argument("--calibration-scenes", type=int, default=300, metavar="N",
+                        help="generate N scenes (val split, seed 1) to calibrate eta on; 0 calibrates on --scenes "
+                             "themselves (default: 300)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     parser.add_argument("--verify-seeds", type=int, default=1, help="fresh frames for PyTorch verify (default: 1)")
 
@@ -268,18 +278,28 @@ def run(args) -> int:
         return 1
     if _subcommand("export.verify_cli", [str(bundle), *trust]):
         return 1
-    _banner("3/5 trace every exit on the scenes")
-    if traces.exists():
-        traces.unlink()  # a fresh bundle: old traces belong to another export
-    if _subcommand("calibration.trace_cli", [str(bundle), "--scenes", str(scenes_dir), "--out", str(traces),
-                                             "--threads", str(args.threads), *trust]):
-        return 1
-    _banner("4/5 calibrate eta")
+    _banner("3/5 trace every exit on the calibration scenes and the demo scenes")
+    calibration_traces, to_trace = traces, [(scenes_dir, traces)]
+    if args.calibration_scenes:
+        calibration_dir, calibration_traces = out / "calibration_scenes", out / "calibration_traces.jsonl"
+        print(f"calibration scenes: {args.calibration_scenes} generated into {calibration_dir} "
+              f"(split {CALIBRATION_SPLIT}, seed {CALIBRATION_SEED}; kept for a rerun)")
+        if _subcommand("scenes.cli", ["generate", "--n", str(args.calibration_scenes), "--split", CALIBRATION_SPLIT,
+                                      "--seed", str(CALIBRATION_SEED), "--out", str(calibration_dir),
+                                      "--workers", str(max(1, args.threads))]):
+            return 1
+        to_trace.insert(0, (calibration_dir, calibration_traces))
+    for directory, path in to_trace:
+        path.unlink(missing_ok=True)  # a fresh bundle: old traces belong to another export
+        if _subcommand("calibration.trace_cli", [str(bundle), "--scenes", str(directory), "--out", str(path),
+                                                 "--threads", str(args.threads), *trust]):
+            return 1
+    _banner("4/5 calibrate eta" + (f" on the {args.calibration_scenes} calibration scenes" if args.calibration_scenes else ""))
     budget = args.budget_ms
     if budget is None:
-        budget = _fixed_b15_mean_ms(traces)
+        budget = _fixed_b15_mean_ms(calibration_traces)
         print(f"budget: {budget:.2f} ms = the fixed-B15 policy's mean latency in this run (--budget-ms to change)")
-    rc = _subcommand("calibration.cli", [str(bundle), "--traces", str(traces), "--budget-ms", f"{budget:.6f}",
+    rc = _subcommand("calibration.cli", [str(bundle), "--traces", str(calibration_traces), "--budget-ms", f"{budget:.6f}",
                                          "--stat", args.stat, "--plots", str(out), "--write-profile",
                                          "--json", str(out / "calibration.json"), "--key", str(key), *trust])
     if rc:
@@ -289,6 +309,9 @@ def run(args) -> int:
     rows, mismatches = _plan_scenes(bundle, scenes_dir, traces, args.threads, pub)
     _plans_picture(rows, out / "plans.png")
     _banner("summary")
+    if args.calibration_scenes:
+        print(f"eta was calibrated on the {args.calibration_scenes} calibration scenes; the rows below are the "
+              f"{len(rows)} demo scenes, which calibration did not see")
     _summary(out, traces, rows, bundle, pub)
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))

@@ -10,8 +10,9 @@ from tests.conftest import ROOT
 
 def test_demo_runs_end_to_end_and_every_plan_equals_the_replay(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "awam", "demo", "--out", str(out)], cwd=ROOT, capture_output=True,
-                          text=True, timeout=2400)
+    n_calibration = 12  # the default is 300 generated scenes; a few keep the suite fast on the same path
+    proc = subprocess.run([sys.executable, "-m", "awam", "demo", "--out", str(out), "--calibration-scenes",
+                           str(n_calibration)], cwd=ROOT, capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     for step in ("1/5 export", "2/5 verify", "3/5 trace", "4/5 calibrate", "5/5 plan"):
         assert step in proc.stdout
@@ -25,8 +26,10 @@ def test_demo_runs_end_to_end_and_every_plan_equals_the_replay(tmp_path):
         assert (out / picture).stat().st_size > 10_000
     manifest = json.loads((out / "bundle" / "manifest.json").read_text())
     assert manifest["eta"]["provenance"]["source"] == "calibration"
-    assert manifest["eta"]["provenance"]["scene_count"] == n_scenes
-    assert manifest["latency_profile"]["source"]["scene_count"] == n_scenes
+    assert manifest["eta"]["provenance"]["scene_count"] == n_calibration  # calibrated on the generated scenes
+    assert manifest["latency_profile"]["source"]["scene_count"] == n_calibration
+    assert len(list((out / "calibration_scenes").glob("val-*.npz"))) == n_calibration
+    assert "calibration did not see" in summary
     calibration = json.loads((out / "calibration.json").read_text())
     assert calibration["choice"]["latency_ms"] <= manifest["eta"]["provenance"]["budget_ms"] + 1e-9
     # the demo signs with a throwaway key in its out dir and trusts only that key (issue 14)
