@@ -24,8 +24,14 @@ model source:
                                         the heads + scorer file; exported streaming, one segment in memory
                                         at a time, in --dtype fp32 or fp16
 
+variant (--variant fp16|int8-dynamic|int8-qdq): the fp32 export, then the same build as
+  `awam optimize PARENT --out B --variant NAME` (export.optimize_cli.build); --out holds the variant,
+  the fp32 parent goes to --parent-out DIR (kept, for `awam verify B --against DIR`) or to a temporary
+  directory removed afterwards. --key signs the variant as written last (and a kept parent).
+
 example:
   awam export --config tiny --random-init --seed 0 --out B
+  awam export --checkpoint CKPT --variant int8-dynamic --parent-out B --out B-int8 --key demo.key
   awam verify B --checkpoint random-init:tiny:0 && awam verify B
   awam export --preset wan2.2-ti2v-5b --dit DIT --adapter LORA --planner planner.safetensors \
       --vae Wan2.2_VAE.pth --t5 models_t5_umt5-xxl-enc-bf16.pth --tokenizer umt5-xxl --dtype fp16 --out B
@@ -79,6 +85,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--external-threshold-mb", type=float, default=None,
                         help="weights size above which a graph gets external data in auto mode "
                              "(default: 1984 MiB, under the 2 GiB protobuf limit)")
+    from export.optimize_cli import add_build_arguments
+    from export.variants import VARIANTS
+
+    variant = parser.add_argument_group("variant (awam optimize after the export)")
+    variant.add_argument("--variant", choices=("fp32", *VARIANTS), default="fp32",
+                         help="precision variant the command writes to --out (default: fp32, the export itself)")
+    variant.add_argument("--parent-out", metavar="DIR",
+                         help="keep the fp32 parent of a --variant here (default: a temporary directory)")
+    add_build_arguments(variant)
 
 
 def _model_source(args) -> str:
@@ -94,6 +109,66 @@ def _model_source(args) -> str:
 
 
 def run(args) -> int:
+    if args.variant == "fp32":
+        if args.parent_out or args.graph or args.calibration_scenes:
+            print("awam export: --parent-out, --graph and --calibration-scenes need --variant "
+                  "fp16|int8-dynamic|int8-qdq", file=sys.stderr)
+            return 2
+        return _run_export(args)
+    return run_variant(args)
+
+
+def run_variant(args) -> int:
+    """`awam export ... --variant NAME`: the fp32 export into the parent directory, then
+    export.optimize_cli.build (the code of `awam optimize`) into --out, signed with --key last."""
+    import argparse as argparse_module
+    import shutil
+    import tempfile
+
+    from export.optimize_cli import build, check_build_arguments
+    from export.out_dir import BundleWriteError, check_out_dir
+
+    try:
+        check_build_arguments(args, args.variant)
+        if args.calibration_scenes is not None and not Path(args.calibration_scenes).is_dir():
+            raise ValueError(f"--calibration-scenes {args.calibration_scenes}: not a directory")
+        check_out_dir(args.out)
+        if args.parent_out is not None:
+            check_out_dir(args.parent_out)
+            if Path(args.parent_out).resolve() == Path(args.out).resolve():
+                raise ValueError(f"--parent-out and --out are the same directory ({args.out})")
+        key = None
+        if args.key is not None:
+            from runtime.signing import load_private_key
+
+            key = load_private_key(args.key)  # refuse a bad key before minutes of export
+    except (ValueError, BundleWriteError) as exc:
+        print(f"awam export: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if args.parent_out is not None:
+        parent, temporary = Path(args.parent_out), False
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        parent, temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.fp32-parent-", dir=out.parent)), True
+    try:
+        parent_args = argparse_module.Namespace(**vars(args))
+        parent_args.out = str(parent)
+        parent_args.key = args.key if not temporary else None  # a temporary parent is read once, here
+        print(f"awam export: fp32 parent -> {parent}" + (" (temporary)" if temporary else ""), flush=True)
+        rc = _run_export(parent_args)
+        if rc:
+            return rc
+        trust = {"trusted_keys": [key.public_key()]} if parent_args.key else {"allow_unsigned": True}
+        print(f"\nawam export: {args.variant} variant -> {out}", flush=True)
+        return build(parent, out, args.variant, args, trust=trust, signing_key=args.key, threads=1,
+                     prog="awam export")
+    finally:
+        if temporary:
+            shutil.rmtree(parent, ignore_errors=True)
+
+
+def _run_export(args) -> int:
     if args.dit is not None:
         return run_composed(args)
     from export.out_dir import BundleWriteError, check_out_dir
