@@ -15,6 +15,12 @@ Each step runs the same code as its own subcommand (`awam export`, `verify`, `tr
 this process. Signatures: the demo makes a throwaway key pair OUT/keys/demo.key, demo.pub (kept for a
 rerun), exports a signed bundle, trusts only demo.pub in every later step and re-signs the calibrated
 manifest with demo.key, as a vehicle owner would with a real key.
+
+`--variant NAME` (off by default) then builds that variant of the calibrated bundle into OUT/bundle-NAME
+(`awam optimize`), checks it against its parent on the demo scenes (`awam verify B2 --against B`), traces
+it on the same scene sets, calibrates it on its own calibration traces for the same budget (a variant
+carries no eta from its parent), plans the demo scenes with its eta and prints parent and variant side by
+side (`side_by_side`): chosen eta, mean true score, latency mean and p95.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ import argparse
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,6 +64,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "themselves (default: 300)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     parser.add_argument("--verify-seeds", type=int, default=1, help="fresh frames for PyTorch verify (default: 1)")
+    from export.variants import VARIANTS
+
+    parser.add_argument("--variant", choices=VARIANTS, default=None,
+                        help="after the fp32 steps, also build this variant of the bundle (awam optimize), verify it "
+                             "against its parent on the scenes, trace and calibrate it on its own traces, and print "
+                             "parent and variant side by side (default: off)")
 
 
 def demo_keys(out: Path) -> tuple[Path, Path]:
@@ -92,7 +105,7 @@ def _fixed_b15_mean_ms(traces: Path) -> float:
     return policy.stat_ms("mean")
 
 
-def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int, trusted_key: Path):
+def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int, trusted_key: Path, verbose: bool = True):
     """Plan every scene with the bundle's (calibrated) eta; compare with the offline replay, scene by scene."""
     import numpy as np
 
@@ -123,8 +136,9 @@ def _plan_scenes(bundle: Path, scenes_dir: Path, traces: Path, threads: int, tru
         mismatches += not agrees
         rows.append((scene, result, score, agrees))
     print(f"eta = {eta:g}   ({len(rows)} scenes, {threads} threads)")
-    print(f"  {'scene':<22} {'scenario':<14} {'stop':>4} {'sel':>4} {'Q':>7} {'PDMS':>6} {'ms':>7}  replay")
-    for scene, r, score, agrees in rows:
+    if verbose:
+        print(f"  {'scene':<22} {'scenario':<14} {'stop':>4} {'sel':>4} {'Q':>7} {'PDMS':>6} {'ms':>7}  replay")
+    for scene, r, score, agrees in rows if verbose else ():
         print(f"  {scene.scene_id:<22} {scene.scenario:<14} {r.exit_block:>4} {r.selected_exit:>4} {r.q:>7.2f} "
               f"{100 * score:>6.1f} {r.total_ms:>7.1f}  {'same' if agrees else 'DIFFERENT'}")
     total = np.array([r.total_ms for _, r, _, _ in rows])
@@ -245,6 +259,99 @@ def _summary(out: Path, traces: Path, rows, bundle: Path, trusted_key: Path) -> 
         print("conclusion: " + conclusion(chosen, table.fixed, float(budget), stat, references, cv))
 
 
+@dataclass(frozen=True)
+class PlannedFigures:
+    """One bundle's planning on the demo scenes: its eta (and where it came from), the mean true score
+    (PDMS x100) and the per-frame latency (ms) of the plans `_plan_scenes` made."""
+    name: str
+    eta: float
+    eta_source: str
+    score_mean: float
+    latency_mean_ms: float
+    latency_p95_ms: float
+    scenes: int
+
+
+def planned_figures(name: str, eta: float, eta_source: str, rows) -> PlannedFigures:
+    """PlannedFigures from `_plan_scenes` rows (scene, PlanResult, score 0-1, agrees)."""
+    import numpy as np
+
+    total = np.array([r.total_ms for _, r, _, _ in rows], dtype=float)
+    return PlannedFigures(name, float(eta), eta_source, 100 * float(np.mean([s for _, _, s, _ in rows])),
+                          float(total.mean()), float(np.percentile(total, 95)), len(rows))
+
+
+def side_by_side(parent: PlannedFigures, variant: PlannedFigures) -> str:
+    """The parent and its variant in two columns, with the difference (variant - parent; latency also as the
+    variant / parent ratio)."""
+    def eta_text(f: PlannedFigures) -> str:
+        return ("inf" if math.isinf(f.eta) else f"{f.eta:.4g}") + f" ({f.eta_source})"
+
+    lines = [f"  {'':<22} {parent.name:>22} {variant.name:>22} {'variant - parent':>18}",
+             f"  {'chosen eta':<22} {eta_text(parent):>22} {eta_text(variant):>22} {'':>18}",
+             f"  {'mean true score':<22} {parent.score_mean:>22.2f} {variant.score_mean:>22.2f} "
+             f"{variant.score_mean - parent.score_mean:>+18.2f}"]
+    for label, a, b in (("latency mean (ms)", parent.latency_mean_ms, variant.latency_mean_ms),
+                        ("latency p95 (ms)", parent.latency_p95_ms, variant.latency_p95_ms)):
+        ratio = f" ({b / a:.2f}x)" if a > 0 else ""
+        lines.append(f"  {label:<22} {a:>22.1f} {b:>22.1f} {f'{b - a:+.1f}{ratio}':>18}")
+    lines.append(f"  {'scenes':<22} {parent.scenes:>22} {variant.scenes:>22}")
+    return "\n".join(lines)
+
+
+def _eta_source(bundle: Path, trusted_key: Path) -> tuple[float, str]:
+    from runtime.bundle import load_bundle
+
+    loaded = load_bundle(bundle, trusted_keys=[trusted_key])
+    return float(loaded.eta), str(loaded.manifest["eta"]["provenance"]["source"])
+
+
+def _variant_steps(args, out: Path, bundle: Path, scenes_dir: Path, to_trace, budget: float, key: Path, pub: Path,
+                   parent_rows) -> int:
+    """`--variant NAME`: build the variant of the calibrated demo bundle (awam optimize), verify it against
+    its parent on the demo scenes (awam verify B2 --against B), trace it on the same scene sets, calibrate it
+    on its own calibration traces for the parent's budget (a variant carries no eta from its parent), plan
+    the demo scenes with its eta and print parent and variant side by side. Returns 1 when a step failed
+    or was refused, or a plan differs from its replay; 0 otherwise, also when the variant is beyond its task
+    tolerances (printed: a measured result, like a calibration that finds no eta)."""
+    name = args.variant
+    variant = out / f"bundle-{name}"
+    trust = ["--trusted-key", str(pub)]
+    _banner(f"variant {name}: build (awam optimize), verify against the fp32 parent")
+    extra = []
+    if name == "int8-qdq":  # calibration frames of the quantizer: the calibration scenes, never the demo scenes
+        extra = ["--calibration-scenes", str(to_trace[0][0])]
+    if _subcommand("export.optimize_cli", [str(bundle), "--out", str(variant), "--variant", name, "--threads",
+                                           str(args.threads), "--key", str(key), *extra, *trust]):
+        return 1
+    verified = _subcommand("export.verify_cli", [str(variant), "--against", str(bundle), "--scenes", str(scenes_dir),
+                                                 "--threads", str(args.threads), *trust])
+    _banner(f"variant {name}: trace, calibrate on its own traces (budget {budget:.2f} ms, as the parent), plan")
+    variant_traces = []
+    for directory, path in to_trace:
+        path = path.with_name(f"{path.stem}-{name}{path.suffix}")
+        path.unlink(missing_ok=True)
+        if _subcommand("calibration.trace_cli", [str(variant), "--scenes", str(directory), "--out", str(path),
+                                                 "--threads", str(args.threads), *trust]):
+            return 1
+        variant_traces.append(path)
+    rc = _subcommand("calibration.cli", [str(variant), "--traces", str(variant_traces[0]), "--budget-ms", f"{budget:.6f}",
+                                         "--stat", args.stat, "--write-profile", "--json",
+                                         str(out / f"calibration-{name}.json"), "--key", str(key), *trust])
+    if rc:
+        print(f"awam demo: calibration of {name} found no eta within the budget; it plans with the default eta",
+              file=sys.stderr)
+    rows, mismatches = _plan_scenes(variant, scenes_dir, variant_traces[-1], args.threads, pub, verbose=False)
+    print(f"\nparent (fp32) and variant on the {len(rows)} demo scenes, each with the eta calibrated on its own "
+          f"traces; latency from each bundle's plans above ({args.threads} threads, not interleaved)")
+    print(side_by_side(planned_figures("fp32", *_eta_source(bundle, pub), parent_rows),
+                       planned_figures(name, *_eta_source(variant, pub), rows)))
+    print(f"verify {name} --against fp32 on the demo scenes: " + (
+        "PASS" if verified == 0 else "FAIL: beyond the tolerances its manifest carries (the check table above); "
+        "a measured result, so the demo goes on" if verified == 1 else f"refused (exit {verified})"))
+    return int(verified > 1 or mismatches > 0)
+
+
 def run(args) -> int:
     t0 = time.monotonic()
     out = Path(args.out)
@@ -313,6 +420,9 @@ def run(args) -> int:
         print(f"eta was calibrated on the {args.calibration_scenes} calibration scenes; the rows below are the "
               f"{len(rows)} demo scenes, which calibration did not see")
     _summary(out, traces, rows, bundle, pub)
+    failed_variant = 0
+    if args.variant:
+        failed_variant = _variant_steps(args, out, bundle, scenes_dir, to_trace, budget, key, pub, rows)
     print(f"\nwrote {out / 'frontier.png'}, {out / 'exit_histogram.png'}, {out / 'plans.png'}")
     print(f"demo finished in {time.monotonic() - t0:.0f} s" + ("" if trained else " (random-init model, see NOTE above)"))
-    return 0 if mismatches == 0 else 1
+    return 0 if mismatches == 0 and not failed_variant else 1

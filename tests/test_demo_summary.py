@@ -34,3 +34,28 @@ def test_a_fixed_exit_that_beats_the_chosen_eta_is_named():
 def test_no_fixed_exit_within_the_budget():
     text = conclusion(_policy("a", "adaptive", 50.0, None, 0.6, 40.0), FIXED, 45.0, "mean", {})
     assert text.startswith("no fixed exit fits the 45.0 ms budget")
+
+
+def _rows(scores, totals_ms):
+    """`_plan_scenes` rows (scene, result, score 0-1, agrees) with only what the figures read."""
+    from types import SimpleNamespace
+
+    return [(None, SimpleNamespace(total_ms=t), s, True) for s, t in zip(scores, totals_ms)]
+
+
+def test_variant_side_by_side_shows_each_bundles_eta_score_and_latency_with_the_difference():
+    from calibration.demo import planned_figures, side_by_side
+
+    parent = planned_figures("fp32", 62.5, "calibration", _rows([0.8, 0.9, 1.0, 0.7], [10.0, 20.0, 30.0, 40.0]))
+    assert (round(parent.score_mean, 9), parent.latency_mean_ms, parent.scenes) == (85.0, 25.0, 4)
+    assert parent.latency_p95_ms == np.percentile([10.0, 20.0, 30.0, 40.0], 95)
+    variant = planned_figures("int8-dynamic", float("inf"), "default", _rows([0.8, 0.8, 1.0, 0.6],
+                                                                            [8.0, 16.0, 24.0, 32.0]))
+    table = side_by_side(parent, variant).splitlines()
+    assert table[0].split() == ["fp32", "int8-dynamic", "variant", "-", "parent"]
+    assert table[1].split() == ["chosen", "eta", "62.5", "(calibration)", "inf", "(default)"]
+    assert table[2].split() == ["mean", "true", "score", "85.00", "80.00", "-5.00"]
+    assert table[3].split() == ["latency", "mean", "(ms)", "25.0", "20.0", "-5.0", "(0.80x)"]
+    p95 = np.percentile([8.0, 16.0, 24.0, 32.0], 95)
+    assert table[4].split()[3:] == [f"{parent.latency_p95_ms:.1f}", f"{p95:.1f}",
+                                    f"{p95 - parent.latency_p95_ms:+.1f}", f"({p95 / parent.latency_p95_ms:.2f}x)"]
