@@ -2,9 +2,16 @@
 
 Input: uint8 RGB image H x W x 3, any size. Outputs float32 [1, 3, height, width] (NCHW):
 backbone scaled x / 127.5 - 1 to [-1, 1]; scorer (x / 255 - mean) / std (ImageNet statistics by default).
+
+Each normalisation is a function of one uint8 value (and its channel), so it is applied through a
+256-entry float32 table computed with the same float32 operations (x.astype(float32) / 127.5 - 1, and
+(x / 255 - mean[c]) / std[c]): the outputs are bit-identical to the elementwise formulas, and the per-frame
+work is one resize, one uint8 transpose to NCHW and one table lookup per channel plane (cv2.LUT) instead
+of four float passes and a float transpose (about 3x faster on the tiny preset's frames).
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Mapping
 
 import cv2
@@ -29,16 +36,49 @@ def _resized(image: np.ndarray, spec: Mapping) -> np.ndarray:
     return out
 
 
+_VALUES = np.arange(256, dtype=np.uint8).astype(np.float32)
+"""Every uint8 value as float32, the domain of the normalisation tables."""
+
+
+@lru_cache(maxsize=None)
+def _backbone_table() -> np.ndarray:
+    """[1, 256] float32: v / 127.5 - 1 for every uint8 value v, in float32 as the formula computes it."""
+    table = (_VALUES / np.float32(127.5) - np.float32(1.0)).reshape(1, 256)
+    table.setflags(write=False)
+    return table
+
+
+@lru_cache(maxsize=16)
+def _scorer_tables(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    """[3, 1, 256] float32: (v / 255 - mean[c]) / std[c] for channel c and every uint8 value v."""
+    mean_f = np.broadcast_to(np.asarray(mean, dtype=np.float32), (3,))[:, None]
+    std_f = np.broadcast_to(np.asarray(std, dtype=np.float32), (3,))[:, None]
+    tables = ((_VALUES[None, :] / np.float32(255.0) - mean_f) / std_f).reshape(3, 1, 256)
+    tables.setflags(write=False)
+    return tables
+
+
+def _normalised(resized: np.ndarray, tables: np.ndarray) -> np.ndarray:
+    """[1, 3, h, w] float32 from uint8 [h, w, 3] through per-channel tables [3, 1, 256] (or one [1, 256])."""
+    planes = np.ascontiguousarray(resized.transpose(2, 0, 1))  # uint8 NCHW: the cheap transpose
+    h, w = planes.shape[1:]
+    if tables.ndim == 2:  # one table for every channel: one lookup over the stacked planes
+        return cv2.LUT(planes.reshape(3 * h, w), tables).reshape(1, 3, h, w)
+    out = np.empty((1, 3, h, w), dtype=np.float32)
+    for c in range(3):
+        out[0, c] = cv2.LUT(planes[c], tables[c])
+    return out
+
+
 def backbone_input(image: np.ndarray, spec: Mapping) -> np.ndarray:
-    x = _resized(image, spec).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+    """x / 127.5 - 1 of the resized image (x as float32), [1, 3, height, width] float32."""
+    return _normalised(_resized(image, spec), _backbone_table())
 
 
 def scorer_input(image: np.ndarray, spec: Mapping) -> np.ndarray:
-    mean = np.asarray(spec["mean"], dtype=np.float32)
-    std = np.asarray(spec["std"], dtype=np.float32)
-    x = (_resized(image, spec).astype(np.float32) / np.float32(255.0) - mean) / std
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+    """(x / 255 - mean) / std of the resized image (float32, per channel), [1, 3, height, width] float32."""
+    tables = _scorer_tables(tuple(float(m) for m in spec["mean"]), tuple(float(s) for s in spec["std"]))
+    return _normalised(_resized(image, spec), tables)
 
 
 def preprocess(image: np.ndarray, preprocessing: Mapping) -> tuple[np.ndarray, np.ndarray]:
