@@ -42,7 +42,7 @@ def noise_shapes(config: Mapping) -> dict[str, tuple[int, ...]]:
     return shapes
 
 
-def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
+def draw_plan_noise(config: Mapping, seed: int, out: Mapping[str, np.ndarray] | None = None) -> Mapping[str, np.ndarray]:
     """Noise for one plan from `AWAMConfig.to_dict()` and a seed, drawn with numpy.random.default_rng(seed).
 
     Keys and draw order (each `rng.standard_normal(shape, dtype=float32)`, shapes from `noise_shapes`):
@@ -51,9 +51,18 @@ def draw_plan_noise(config: Mapping, seed: int) -> dict[str, np.ndarray]:
     2. for each exit e in config["exits"] order (1-based block counts, written in decimal):
        "head_noise_init/<e>": [horizon, action_dim] (the DDIM start x_T), then
        "head_noise_steps/<e>": [len(ddim_timesteps), horizon, action_dim] (used only where ddim_eta > 0).
+    out: {key: C-contiguous float32 array of that shape} to draw into (the runtime passes views of its bound
+    buffers); the values are the same as the returned arrays' (numpy fills `out` with the same draws).
     """
     shapes = noise_shapes(config)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
-    return {key: rng.standard_normal(shape, dtype=np.float32) for key, shape in shapes.items()}
+    if out is None:
+        return {key: rng.standard_normal(shape, dtype=np.float32) for key, shape in shapes.items()}
+    for key, shape in shapes.items():  # the same draws, in the same order, written into the caller's arrays
+        target = out[key]
+        if target.shape != shape or target.dtype != np.float32 or not target.flags.c_contiguous:
+            raise ValueError(f"out['{key}'] must be C-contiguous float32 {shape}, got {target.dtype} {target.shape}")
+        rng.standard_normal(dtype=np.float32, out=target)
+    return out

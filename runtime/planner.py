@@ -162,11 +162,18 @@ class Runtime:
         self.preprocessing = bundle.manifest["preprocessing"]
         self.latency = LatencyProfile(bundle.manifest["latency_profile"])
         store = self.runner.store
-        self._text_context = np.zeros(store.shape("text_context"), dtype=np.float32)
         self._noise_shapes = {video_noise_key(): store.shape("video_noise")}
         for b in bundle.exits:
             self._noise_shapes[head_noise_init_key(b)] = store.shape(f"noise_init@{b}")[1:]
             self._noise_shapes[head_noise_steps_key(b)] = store.shape(f"noise_steps@{b}")[1:]
+        # Frame inputs are filled in place (ValueStore.host: on the CPU the bound buffers themselves):
+        # noise key -> (store key, host array of the noise's shape), the two images, the text context.
+        self._noise_buffers = {video_noise_key(): ("video_noise", store.host("video_noise"))}
+        for b in bundle.exits:
+            self._noise_buffers[head_noise_init_key(b)] = (f"noise_init@{b}", store.host(f"noise_init@{b}")[0])
+            self._noise_buffers[head_noise_steps_key(b)] = (f"noise_steps@{b}", store.host(f"noise_steps@{b}")[0])
+        self._noise_out = {key: array for key, (_, array) in self._noise_buffers.items()}
+        self._images = (store.host("backbone_image"), store.host("scorer_image"))
 
     @classmethod
     def from_path(cls, path, *, trusted_keys=None, allow_unsigned: bool = False, release_state=None,
@@ -194,16 +201,16 @@ class Runtime:
         """Write the caption's text context (zero-padded to the prologue's rows); a caption the bundle's
         table lacks raises runtime.text_table.UnknownCaption (a BundleError)."""
         rows = self.bundle.text.lookup(caption)
-        buffer = self._text_context
+        buffer = self.runner.store.host("text_context")
         buffer[0, :rows.shape[0]] = rows
         buffer[0, rows.shape[0]:] = 0.0
-        self.runner.store.write("text_context", buffer)
+        self.runner.store.commit("text_context")
 
-    def _noise(self, seed: int | None, noise: Mapping | None) -> Mapping:
+    def _check_noise(self, seed: int | None, noise: Mapping | None) -> None:
         if noise is None:
             if seed is None:
                 raise ValueError("plan needs a seed or an explicit noise dict")
-            return draw_plan_noise(self.config, seed)
+            return
         if not isinstance(noise, Mapping):
             raise PlanError(f"noise must be a mapping of arrays, got {type(noise).__name__}")
         for key, shape in self._noise_shapes.items():
@@ -214,7 +221,17 @@ class Runtime:
                 raise PlanError(f"noise '{key}' is {value.dtype} {value.shape}, expected float32 {tuple(shape)}")
             if not np.all(np.isfinite(value)):
                 raise PlanError(f"noise '{key}' contains NaN or infinite values")
-        return noise
+
+    def _write_noise(self, seed: int | None, noise: Mapping | None) -> None:
+        """Every draw of the frame into its bound buffer: drawn there from the seed, or the caller's arrays
+        (checked by _check_noise) copied in."""
+        if noise is None:
+            draw_plan_noise(self.config, seed, out=self._noise_out)
+        else:
+            for key, array in self._noise_out.items():
+                array[...] = noise[key]
+        for store_key, _ in self._noise_buffers.values():
+            self.runner.store.commit(store_key)
 
     def _exits_to_decode(self, mode: str, exit: int | None) -> list[int]:
         exits = self.bundle.exits
@@ -284,18 +301,18 @@ class Runtime:
                                             and math.isfinite(deadline_ms)):
             raise PlanError(f"deadline_ms must be a positive finite number, got {deadline_ms!r}")
         ego_history, command = _check_frame(ego_history, command)
-        noise = self._noise(seed, noise)
+        self._check_noise(seed, noise)
         run, store = self.runner.run, self.runner.store
         timings: dict[str, float] = {}
 
         t = clock()
-        backbone_image, scorer_image = preprocess(image_uint8_rgb, self.preprocessing)
-        store.write("backbone_image", backbone_image)
-        store.write("scorer_image", scorer_image)
+        preprocess(image_uint8_rgb, self.preprocessing, out=self._images)  # into the bound image buffers
+        store.commit("backbone_image")
+        store.commit("scorer_image")
         ego_status, history = head_inputs(ego_history, command)
         store.write("ego_status", ego_status[None])
         store.write("history", history[None])
-        store.write("video_noise", noise[video_noise_key()])
+        self._write_noise(seed, noise)  # every exit's draws, before any stage runs
         timings["preprocess"] = (clock() - t) * 1e3
 
         t = clock()
@@ -324,8 +341,6 @@ class Runtime:
                 run(key)
                 timings[key] = (clock() - t) * 1e3
                 segments_run += 1
-            store.write(f"noise_init@{b}", noise[head_noise_init_key(b)][None])
-            store.write(f"noise_steps@{b}", noise[head_noise_steps_key(b)][None])
             for key in (f"head@{b}", f"scorer_traj@{b}"):
                 t = clock()
                 run(key)

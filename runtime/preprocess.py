@@ -58,30 +58,46 @@ def _scorer_tables(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarra
     return tables
 
 
-def _normalised(resized: np.ndarray, tables: np.ndarray) -> np.ndarray:
-    """[1, 3, h, w] float32 from uint8 [h, w, 3] through per-channel tables [3, 1, 256] (or one [1, 256])."""
+def _lut(src: np.ndarray, table: np.ndarray, dst: np.ndarray) -> None:
+    got = cv2.LUT(src, table, dst=dst)  # opencv writes into a matching C-contiguous dst
+    if got.ctypes.data != dst.ctypes.data:
+        dst[...] = got
+
+
+def _normalised(resized: np.ndarray, tables: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """[1, 3, h, w] float32 from uint8 [h, w, 3] through per-channel tables [3, 1, 256] (or one [1, 256]),
+    written into `out` when given (C-contiguous float32 of that shape)."""
     planes = np.ascontiguousarray(resized.transpose(2, 0, 1))  # uint8 NCHW: the cheap transpose
     h, w = planes.shape[1:]
+    if out is None:
+        out = np.empty((1, 3, h, w), dtype=np.float32)
+    elif out.shape != (1, 3, h, w) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be C-contiguous float32 {(1, 3, h, w)}, got {out.dtype} {out.shape}")
     if tables.ndim == 2:  # one table for every channel: one lookup over the stacked planes
-        return cv2.LUT(planes.reshape(3 * h, w), tables).reshape(1, 3, h, w)
-    out = np.empty((1, 3, h, w), dtype=np.float32)
-    for c in range(3):
-        out[0, c] = cv2.LUT(planes[c], tables[c])
+        _lut(planes.reshape(3 * h, w), tables, out.reshape(3 * h, w))
+    else:
+        for c in range(3):
+            _lut(planes[c], tables[c], out[0, c])
     return out
 
 
-def backbone_input(image: np.ndarray, spec: Mapping) -> np.ndarray:
-    """x / 127.5 - 1 of the resized image (x as float32), [1, 3, height, width] float32."""
-    return _normalised(_resized(image, spec), _backbone_table())
+def backbone_input(image: np.ndarray, spec: Mapping, out: np.ndarray | None = None) -> np.ndarray:
+    """x / 127.5 - 1 of the resized image (x as float32), [1, 3, height, width] float32 (into `out`)."""
+    return _normalised(_resized(image, spec), _backbone_table(), out)
 
 
-def scorer_input(image: np.ndarray, spec: Mapping) -> np.ndarray:
-    """(x / 255 - mean) / std of the resized image (float32, per channel), [1, 3, height, width] float32."""
+def scorer_input(image: np.ndarray, spec: Mapping, out: np.ndarray | None = None) -> np.ndarray:
+    """(x / 255 - mean) / std of the resized image (float32, per channel), [1, 3, height, width] float32
+    (into `out`)."""
     tables = _scorer_tables(tuple(float(m) for m in spec["mean"]), tuple(float(s) for s in spec["std"]))
-    return _normalised(_resized(image, spec), tables)
+    return _normalised(_resized(image, spec), tables, out)
 
 
-def preprocess(image: np.ndarray, preprocessing: Mapping) -> tuple[np.ndarray, np.ndarray]:
-    """(backbone input, scorer input) for one frame."""
+def preprocess(image: np.ndarray, preprocessing: Mapping, out: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(backbone input, scorer input) for one frame; `out` = two arrays to fill instead (the runtime passes
+    its bound input buffers), returned."""
     image = check_image(image)
-    return backbone_input(image, preprocessing["backbone"]), scorer_input(image, preprocessing["scorer"])
+    backbone, scorer = (None, None) if out is None else out
+    return (backbone_input(image, preprocessing["backbone"], backbone),
+            scorer_input(image, preprocessing["scorer"], scorer))

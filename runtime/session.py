@@ -4,7 +4,9 @@ Like onnxruntime-genai's decoder pipeline: every stage names its graph, which st
 inputs and which receive its outputs. The store holds one preallocated OrtValue per entry on the
 provider's device; each stage's IOBinding is bound once at construction and reused for every frame, so
 the hidden state never leaves the device between segments. Host data enters only through
-`ValueStore.write` (an in-place copy into the bound buffer) and leaves only through `ValueStore.read`.
+`ValueStore.write` (an in-place copy into the bound buffer) or `ValueStore.host` + `commit` (filled in
+place: on the CPU the bound buffer itself, so the frame's images and noise are never copied), and leaves
+only through `ValueStore.read`.
 
 Store keys: frame inputs `text_context` (the caption's row of the bundle's text table, zero-padded),
 `backbone_image`, `scorer_image`, `video_noise`, `ego_status`, `history`, `noise_init@<exit>`,
@@ -99,6 +101,7 @@ class ValueStore:
         self.device, self.device_id = device, device_id
         self._values: dict[str, ort.OrtValue] = {}
         self._specs: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+        self._host: dict[str, np.ndarray] = {}
 
     def declare(self, key: str, shape: tuple, dtype: str, where: str) -> None:
         concrete = tuple(d if isinstance(d, int) else 1 for d in shape)
@@ -110,6 +113,8 @@ class ValueStore:
         self._specs[key] = spec
         self._values[key] = ort.OrtValue.ortvalue_from_shape_and_type(list(concrete), spec[1], self.device,
                                                                       self.device_id)
+        # CPU: a numpy view of the bound buffer itself (OrtValue.numpy() shares its memory); else a staging copy
+        self._host[key] = self._values[key].numpy() if self.device == "cpu" else np.empty(concrete, spec[1])
 
     def value(self, key: str) -> ort.OrtValue:
         return self._values[key]
@@ -122,6 +127,16 @@ class ValueStore:
         shape, dtype = self._specs[key]
         array = np.ascontiguousarray(array, dtype=dtype).reshape(shape)
         self._values[key].update_inplace(array)
+
+    def host(self, key: str) -> np.ndarray:
+        """A C-contiguous host array of the entry's shape and dtype to fill in place, then `commit(key)`: on
+        the CPU it is the bound buffer itself (no copy at all), on a device a host staging array."""
+        return self._host[key]
+
+    def commit(self, key: str) -> None:
+        """Make what was written into `host(key)` the bound value (a host-to-device copy off the CPU)."""
+        if self.device != "cpu":
+            self._values[key].update_inplace(self._host[key])
 
     def read(self, key: str) -> np.ndarray:
         """A host copy (the buffer is overwritten by the next frame)."""

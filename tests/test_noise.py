@@ -44,3 +44,15 @@ def test_refuses_bad_config_or_seed():
         draw_plan_noise(tiny().to_dict(), -1)
     with pytest.raises(ValueError, match="seed"):
         draw_plan_noise(tiny().to_dict(), 1.5)
+
+
+def test_drawing_into_caller_arrays_gives_the_same_draws_and_refuses_a_wrong_shape():
+    config = tiny().to_dict()
+    want = draw_plan_noise(config, 11)
+    out = {key: np.full(value.shape, np.nan, dtype=np.float32) for key, value in want.items()}
+    assert draw_plan_noise(config, 11, out=out) is out
+    for key, value in want.items():
+        assert np.array_equal(out[key].view(np.uint32), value.view(np.uint32)), key
+    out["video_noise"] = np.zeros((1, *want["video_noise"].shape), dtype=np.float32)
+    with pytest.raises(ValueError, match="video_noise"):
+        draw_plan_noise(config, 11, out=out)

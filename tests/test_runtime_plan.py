@@ -129,6 +129,22 @@ def test_explicit_noise_equals_seeded_noise(runtime, frame):
     assert [x.trajectory.tobytes() for x in a.attempts] == [x.trajectory.tobytes() for x in b.attempts]
 
 
+def test_frame_inputs_are_filled_in_place_in_the_bound_buffers_with_the_contract_values(runtime, frame):
+    from runtime.preprocess import preprocess
+
+    result = runtime.plan(*frame, seed=9, mode="full")
+    store = runtime.runner.store
+    noise = draw_plan_noise(runtime.config, 9)
+    b = runtime.bundle.exits[-1]
+    want = dict(zip(("backbone_image", "scorer_image"), preprocess(frame[0], runtime.preprocessing)))
+    want |= {"video_noise": noise["video_noise"], f"noise_init@{b}": noise[f"head_noise_init/{b}"][None],
+             f"noise_steps@{b}": noise[f"head_noise_steps/{b}"][None]}
+    for key, value in want.items():
+        assert store.host(key).ctypes.data == store.value(key).data_ptr(), key  # the CPU buffer itself: no copy
+        assert store.read(key).tobytes() == value.tobytes(), key
+    assert result.exit_block == b
+
+
 def test_text_context_is_the_captions_table_row(bundle_dir, frame):
     from runtime.bundle import BundleError
 
