@@ -319,8 +319,10 @@ def _variant_steps(args, out: Path, bundle: Path, scenes_dir: Path, to_trace, bu
     trust = ["--trusted-key", str(pub)]
     _banner(f"variant {name}: build (awam optimize), verify against the fp32 parent")
     extra = []
-    if name == "int8-qdq":  # calibration frames of the quantizer: the calibration scenes, never the demo scenes
+    if name == "int8-qdq":  # calibration frames of the quantizer: the calibration scenes (the first scene set)
         extra = ["--calibration-scenes", str(to_trace[0][0])]
+        if not args.calibration_scenes:
+            print("NOTE: --calibration-scenes 0: the quantizer calibrates on the demo scenes it is then verified on")
     if _subcommand("export.optimize_cli", [str(bundle), "--out", str(variant), "--variant", name, "--threads",
                                            str(args.threads), "--key", str(key), *extra, *trust]):
         return 1
