@@ -67,9 +67,11 @@ def pair_tables(cos: torch.Tensor, sin: torch.Tensor) -> tuple[torch.Tensor, tor
 def pair_swap(head_dim: int, dtype: torch.dtype, device=None) -> torch.Tensor:
     """[d, d] permutation matrix: x @ P exchanges the two elements of every pair (x[2m] <-> x[2m+1]).
     Built once per (width, dtype, device) from numpy, so an exported graph holds it as one constant and
-    no attention call copies it; read-only (shared)."""
+    no attention call copies it; read-only (shared). Built outside inference mode even when first asked for
+    inside it (feature caching runs under torch.inference_mode), so a later autograd forward may use it."""
     swap = [i ^ 1 for i in range(head_dim)]
-    return torch.from_numpy(np.eye(head_dim, dtype=np.float32)[swap]).to(dtype=dtype, device=device)
+    with torch.inference_mode(False):
+        return torch.from_numpy(np.eye(head_dim, dtype=np.float32)[swap]).to(dtype=dtype, device=device)
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:

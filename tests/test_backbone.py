@@ -299,3 +299,18 @@ def test_backbone_config_refuses_unsplittable_heads():
         dataclasses.replace(tiny().backbone, num_heads=3)
     with pytest.raises(ValueError, match="freq_dim"):
         dataclasses.replace(tiny().backbone, freq_dim=63)
+
+
+def test_the_cached_rope_pair_swap_is_usable_by_autograd_after_an_inference_mode_forward():
+    """The pair-swap matrix is cached on first use; when that first use is under torch.inference_mode (the
+    training feature pass), a later forward with autograd (LoRA training) must still work."""
+    from models.rope import apply_rope, pair_swap
+
+    pair_swap.cache_clear()
+    x = torch.randn(1, 3, 2, 6)
+    cos, sin = torch.ones(3, 1, 6), torch.zeros(3, 1, 6)
+    with torch.inference_mode():
+        apply_rope(x, cos, sin)
+    w = torch.randn(6, 6, requires_grad=True)
+    apply_rope(x @ w, cos, sin).sum().backward()
+    assert w.grad is not None
