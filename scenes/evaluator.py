@@ -134,6 +134,17 @@ def components(result: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(result[name], np.float64) for name in COMPONENT_COLUMNS], axis=-1).astype(np.float32)
 
 
+GEOMETRY_CACHE_KEYS = ("lane_map", "road_rasters")
+
+
+def release_geometry(scene: Scene) -> None:
+    """Forget the scene's cached lane map and road rasters (about 36 MB a scene at 0.25 m cells), keeping the
+    small per-scene results (EP reference, history states). Loops that score thousands of scenes call this
+    after each one; the next `evaluate` of the scene rebuilds them (about 45 ms)."""
+    for key in GEOMETRY_CACHE_KEYS:
+        scene._cache.pop(key, None)
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 def initial_yaw_rate(scene: Scene) -> float:

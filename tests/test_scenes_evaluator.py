@@ -109,3 +109,20 @@ def test_candidates_are_scored_independently_and_bad_input_is_refused():
         evaluate(scene, np.zeros((2, 6, 3), np.float32))
     with pytest.raises(ValueError, match="non-finite"):
         evaluate(scene, np.full((1, 8, 3), np.nan, np.float32))
+
+
+def test_release_geometry_forgets_the_big_caches_and_keeps_the_scores():
+    """Training scores thousands of scenes: release_geometry drops the ~36 MB lane map and rasters of a
+    scene, keeps the small EP reference, and the next evaluation rebuilds them to the same result."""
+    from scenes.evaluator import GEOMETRY_CACHE_KEYS, evaluate, release_geometry
+    from scenes.io import load_scene
+    from tests.test_scenes_fixtures import FIXTURES
+
+    scene = load_scene(FIXTURES / "fixtures-000004.npz")
+    first = evaluate(scene, scene.expert_trajectory[None])
+    assert all(key in scene._cache for key in GEOMETRY_CACHE_KEYS)
+    release_geometry(scene)
+    assert not any(key in scene._cache for key in GEOMETRY_CACHE_KEYS)
+    assert any(key.startswith("ep_reference") for key in scene._cache)
+    again = evaluate(scene, scene.expert_trajectory[None])
+    assert {k: v.tolist() for k, v in first.items()} == {k: v.tolist() for k, v in again.items()}
