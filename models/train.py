@@ -52,6 +52,11 @@ class TrainConfig:
     """Training scenes whose head samples (all exits) join the pool at each of those points."""
     final_scorer_steps: int = 300
     """Scorer-only steps after the last head samples joined the pool."""
+    feature_noise: float = 0.0
+    """Gaussian noise added to the frozen exit features of every actor batch, as a multiple of each exit's
+    feature std over the training scenes (drawn from the training generator). Regularises the heads: without
+    it they memorise scenes by their features (train PDMS 88, val 72 on 1,500 scenes) instead of reading
+    the ego state and the scene (`models/default/README.md`)."""
     seed: int = 0
 
 
@@ -206,10 +211,13 @@ def perturbations(scene, rng: np.random.Generator) -> np.ndarray:
 
 
 def evaluate_components(scene, trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(components [K, 6] float32 in COMPONENTS order, PDM score [K] float64) from scenes.evaluator."""
-    from scenes.evaluator import components, evaluate
+    """(components [K, 6] float32 in COMPONENTS order, PDM score [K] float64) from scenes.evaluator. The
+    scene's lane map and rasters are released afterwards: training holds thousands of scenes, and at
+    ~36 MB each the cached geometry of 3,000 scenes does not fit in 24 GB."""
+    from scenes.evaluator import components, evaluate, release_geometry
 
     result = evaluate(scene, trajectories)
+    release_geometry(scene)
     return components(result), np.asarray(result["score"], np.float64)
 
 
@@ -373,6 +381,7 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         trajs = perturbations(scenes[i], rng)
         pool.add(i, trajs, evaluate_components(scenes[i], trajs)[0])
     pool_t = pool.tensors()
+    feature_std = feats.exit_hidden[:512].std(dim=(0, 2, 3))  # [E], from the first (up to) 512 scenes
     sample_at = {round(tc.steps * (k + 1) / tc.head_sample_points) for k in range(tc.head_sample_points)}
     log: list[StepLog] = []
     n = len(feats)
@@ -382,8 +391,11 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
             group["lr"] = lr_at(step)
         idx = torch.randint(0, n, (tc.batch,), generator=gen)
         t, noise = draw_actor_noise(model, tc.batch, gen)
-        idx, t, noise = idx[rows], t[:, rows], noise[:, rows]
-        losses = actor(feats.exit_hidden[idx], feats.ego_status[idx], feats.history[idx], feats.expert[idx], t, noise)
+        hidden = feats.exit_hidden[idx]
+        if tc.feature_noise:
+            hidden = hidden + tc.feature_noise * feature_std[None, :, None, None] * torch.randn(hidden.shape, generator=gen)
+        idx, t, noise, hidden = idx[rows], t[:, rows], noise[:, rows], hidden[rows]
+        losses = actor(hidden, feats.ego_status[idx], feats.history[idx], feats.expert[idx], t, noise)
         opt_actor.zero_grad(set_to_none=True)
         losses.sum().backward()
         opt_actor.step()

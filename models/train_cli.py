@@ -17,8 +17,9 @@ import sys
 from pathlib import Path
 
 EPILOG = """\
-The base (backbone, image and text encoders, scorer ViT) stays at random-init:tiny:0; only heads.* and
-scorer.traj_mlp.* / scorer.heads.* are trained and written. Deterministic per --seed on one thread.
+The base (backbone, image and text encoders, scorer ViT) stays frozen: random-init:tiny:0, or the checkpoint
+--init (e.g. the world model of --stage video); only heads.* and scorer.traj_mlp.* / scorer.heads.* are
+trained, and written together with the tensors --init carried. Deterministic per --seed on one thread.
 
 example:
   awam scenes generate --n 1500 --split train --seed 0 --out /tmp/awam_train --workers 2
@@ -44,7 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "eval: validate --init, write the record only; autoencoder / video: world-model "
                              "pre-training (models/stage_cli.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
-                        help="grpo/eval: the imitation checkpoint; video: the autoencoder stage's checkpoint")
+                        help="heads: the base to train on (e.g. the video stage's world model; default "
+                             "random-init:tiny:0); grpo/eval: the imitation checkpoint; video: the autoencoder "
+                             "stage's checkpoint")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--val-from", type=int, default=0, metavar="I",
@@ -65,6 +68,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--head-sample-scenes", type=int, default=400, metavar="N",
                         help="training scenes sampled at each of those times (default: 400)")
     parser.add_argument("--final-scorer-steps", type=int, default=300, help="scorer-only steps at the end")
+    parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
+                        help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
+                             "(default: TrainConfig.feature_noise)")
     parser.add_argument("--ego-mlp-steps", type=int, default=3000, metavar="N",
                         help="updates of the ego-status MLP baseline (default: 3000)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
@@ -90,6 +96,8 @@ def _check(args) -> None:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
+    if args.feature_noise is not None and not args.feature_noise >= 0:
+        raise ValueError(f"--feature-noise must be >= 0, got {args.feature_noise}")
     for name in ("max_scenes", "max_val"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
@@ -160,18 +168,23 @@ def run(args) -> int:
     baselines = {"ego_status_mlp": predict(ego_mlp, val_scenes)}
     if args.stage == "ego-mlp":
         return _run_ego_mlp(args, ego_mlp, ego_cfg, train_scenes, val_scenes, baselines, start)
-    if args.stage in ("grpo", "eval"):
-        from models.checkpoint import CheckpointError, load_checkpoint
+    init_keys: list[str] = []  # tensors of --init that the written overlay must carry on
+    if args.init:
+        from models.checkpoint import CheckpointError, load_checkpoint, read_header_metadata, state_dict_sha256
         try:
             model = load_checkpoint(args.init)
+            init_keys = sorted(read_header_metadata(args.init)[1])
         except CheckpointError as exc:
             print(f"awam train: {exc}", file=sys.stderr)
             return 2
+        state = model.state_dict()  # the features depend on the frozen tensors only, not on heads or scorer heads
+        feature_base = f"{DEFAULT_BASE}+{state_dict_sha256(state, set(state) - set(trainable_keys(model)))}"
     else:
         model = random_init_model(*parse_random_init(DEFAULT_BASE))
+        feature_base = DEFAULT_BASE
     cache = (lambda name: str(Path(args.feature_cache) / f"{name}.safetensors")) if args.feature_cache else (lambda name: None)
     if args.stage == "eval":
-        val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress)
+        val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
         metrics = validate(model, val_feats, val_scenes, baselines)
         record = {"stage": "eval", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
                   "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
@@ -182,8 +195,8 @@ def run(args) -> int:
         print(format_metrics(metrics))
         print(f"wrote {record_path}")
         return 0
-    train_feats = cached_scene_features(model, train_scenes, cache("train"), progress)
-    val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress)
+    train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
+    val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
     if args.stage == "grpo":
         from models.grpo import GRPOConfig, train_grpo
         before = validate(model, val_feats, val_scenes, baselines)
@@ -197,6 +210,7 @@ def run(args) -> int:
         tc = TrainConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
                          **({"batch": args.batch} if args.batch else {}),
                          **({"steps": args.steps} if args.steps else {}),
+                         **({"feature_noise": args.feature_noise} if args.feature_noise is not None else {}),
                          head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
                          final_scorer_steps=args.final_scorer_steps)
         log = train(model, train_feats, train_scenes, tc, progress=progress)
@@ -207,7 +221,7 @@ def run(args) -> int:
         if rank != 0:  # every rank holds the same weights; rank 0 validates and writes
             return 0
     metrics = validate(model, val_feats, val_scenes, baselines)
-    out = save_overlay_checkpoint(model, DEFAULT_BASE, trainable_keys(model), args.out)
+    out = save_overlay_checkpoint(model, DEFAULT_BASE, sorted(set(trainable_keys(model)) | set(init_keys)), args.out)
     record = {
         "command": "awam train " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["train"] else " ".join(sys.argv),
         "base": DEFAULT_BASE,
