@@ -112,9 +112,43 @@ class HeadConfig:
     ddim_eta: float = 0.0
     noise_clip: float = 1.0
     min_sampling_std: float = 1e-4
-    # Min-max normalisation to [-1, 1] (NAVSIM statistics): x, y, heading.
+    # Min-max normalisation to [-1, 1] (NAVSIM statistics): x, y, heading. The box of the trajectories
+    # themselves (the scorer's input scaling; the head's target box when target == "absolute").
     norm_min: tuple[float, float, float] = (-1.57, -19.68, -1.67)
     norm_range: tuple[float, float, float] = (66.74, 42.0, 3.53)
+    target: str = "absolute"
+    """What the DiT denoises. "absolute": the poses, min-max normalised by norm_min / norm_range (ReCogDrive).
+    "cv-residual": the poses minus the constant-velocity extrapolation of the current velocity
+    (vx t_k, vy t_k, 0) with t_k = k * pose_interval_s and (vx, vy) = ego_status[4:6], normalised by
+    residual_min / residual_range: at highway speeds the residual spans a third of the absolute range, so
+    the same eps error costs a third of the metres."""
+    prediction: str = "eps"
+    """What the DiT outputs: "eps", the noise (ReCogDrive, DDPM), or "sample", the clean normalised target
+    x0 (diffusers' prediction_type "sample"); the sampler turns either into eps for the same DDIM update."""
+    pose_interval_s: float = 0.5
+    residual_min: tuple[float, float, float] = (-42.0, -25.0, -1.8)
+    residual_range: tuple[float, float, float] = (60.0, 50.0, 3.6)
+    """The residual box covers every expert of the 3,000 seed-0 training scenes (scenes/): residual x
+    -38.1 ... 14.0 m (hard braking from 26 m/s reaches -38), y -20.6 ... 23.0 m, heading +-1.68 rad."""
+
+    def __post_init__(self) -> None:
+        if self.target not in HEAD_TARGETS:
+            raise ValueError(f"head.target must be one of {HEAD_TARGETS}, got {self.target!r}")
+        if self.prediction not in HEAD_PREDICTIONS:
+            raise ValueError(f"head.prediction must be one of {HEAD_PREDICTIONS}, got {self.prediction!r}")
+        if min(self.norm_range) <= 0 or min(self.residual_range) <= 0 or self.pose_interval_s <= 0:
+            raise ValueError("head.norm_range, head.residual_range and head.pose_interval_s must be positive")
+
+    @property
+    def target_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(min, range) of the normalised target: the residual box for "cv-residual", else the pose box."""
+        if self.target == "cv-residual":
+            return self.residual_min, self.residual_range
+        return self.norm_min, self.norm_range
+
+
+HEAD_TARGETS = ("absolute", "cv-residual")
+HEAD_PREDICTIONS = ("eps", "sample")
 
 
 @dataclass(frozen=True)
@@ -243,6 +277,13 @@ _NESTED = {
 }
 
 
+SIM_NORM_MIN = (-2.0, -22.0, -1.8)
+SIM_NORM_RANGE = (120.0, 44.0, 3.6)
+"""Trajectory box of the tiny preset for the highway-env scenes (x -2 ... 118 m, y +-22 m, heading +-1.8 rad;
+the scorer's input scaling). NAVSIM's box (x up to 65.2 m) clips 35 % of the seed-0 val experts, which reach
+104 m at 26 m/s; a clipped expert scores 76.4 PDMS instead of 100 there."""
+
+
 def tiny() -> AWAMConfig:
     """CPU-trainable preset: 30 blocks of width 128 on a 256x128 camera (96 video tokens)."""
     return AWAMConfig(
@@ -252,7 +293,9 @@ def tiny() -> AWAMConfig:
         camera=CameraConfig(width=256, height=128),
         image_encoder=ImageEncoderConfig(kind="tiny-conv", z_dim=16, channels=(16, 24, 32, 48)),
         text=TextConfig(kind="tiny-transformer", n_tokens=16, width=64, num_layers=2, num_heads=4),
-        head=HeadConfig(width=64, num_layers=4, num_heads=4, mlp_hidden=128, dit_output_dim=64),
+        head=HeadConfig(width=64, num_layers=4, num_heads=4, mlp_hidden=128, dit_output_dim=64,
+                        norm_min=SIM_NORM_MIN, norm_range=SIM_NORM_RANGE, target="cv-residual",
+                        prediction="sample"),
         scorer=ScorerConfig(width=224, height=112, embed_dim=96, depth=4, num_heads=3, native_grid=16,
                             traj_hidden=64, head_hidden=64),
     )

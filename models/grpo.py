@@ -115,8 +115,9 @@ def step_weights(k: int, gamma: float) -> torch.Tensor:
     return torch.tensor([gamma ** (k - 1 - i) for i in range(k)], dtype=torch.float32)
 
 
-def to_trajectory(head: TrajectoryHead, chain: torch.Tensor) -> torch.Tensor:
-    return head.denormalize(chain[:, -1].clamp(-1.0, 1.0))
+def to_trajectory(head: TrajectoryHead, chain: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+    """Metres/radians [B, T, A] of the chains' last states (ego_status [B, 8] gives the head's prior)."""
+    return head.denormalize(chain[:, -1].clamp(-1.0, 1.0), ego_status)
 
 
 def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history, score: Callable,
@@ -128,7 +129,7 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
     hg, eg, sg = rep(h), rep(ego_status), rep(history)
     with torch.no_grad():
         chain = sample_chain(head, hg, eg, sg, steps, gen)
-        trajs = to_trajectory(head, chain).view(b, g, *chain.shape[2:])
+        trajs = to_trajectory(head, chain, eg).view(b, g, *chain.shape[2:])
         rewards = torch.as_tensor(score(trajs.numpy()), dtype=torch.float32)
         adv = group_advantages(rewards).reshape(-1)
         ref_chain = sample_chain(ref, h, ego_status, history, steps, gen)

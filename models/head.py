@@ -11,7 +11,8 @@ Shapes (B batch, L scene tokens, D backbone width, E = cfg.width, T = horizon = 
   ego_status [B, 8] = command one-hot (4), velocity_mps (2), acceleration_mps2 (2) of the current frame.
   history [B, 12] = (x_m, y_m, heading_rad) of the 4 history poses, oldest first (current pose last).
   trajectories [B, T, A] in metres / radians, current rear-axle frame; the DiT works on the min-max
-  normalised values in [-1, 1].
+  normalised values in [-1, 1] of the poses (cfg.target "absolute", ReCogDrive) or of the poses minus the
+  constant-velocity extrapolation of ego_status's velocity ("cv-residual").
 """
 from __future__ import annotations
 
@@ -316,8 +317,11 @@ class TrajectoryHead(nn.Module):
         self.register_buffer("rope_sin", angles.sin().float(), persistent=False)
         self.register_buffer("alphas_cumprod", torch.tensor(cosine_alphas_cumprod(cfg.train_steps),
                                                              dtype=torch.float32), persistent=False)
-        self.register_buffer("norm_min", torch.tensor(cfg.norm_min, dtype=torch.float32), persistent=False)
-        self.register_buffer("norm_range", torch.tensor(cfg.norm_range, dtype=torch.float32), persistent=False)
+        box_min, box_range = cfg.target_box
+        self.register_buffer("norm_min", torch.tensor(box_min, dtype=torch.float32), persistent=False)
+        self.register_buffer("norm_range", torch.tensor(box_range, dtype=torch.float32), persistent=False)
+        pose_times = torch.arange(1, cfg.horizon + 1, dtype=torch.float32) * cfg.pose_interval_s
+        self.register_buffer("pose_times", pose_times, persistent=False)
         self.steps = ddim_steps(cfg)
         self.initialize_weights()
 
@@ -335,12 +339,22 @@ class TrajectoryHead(nn.Module):
         nn.init.zeros_(self.model.final_layer.modulation_proj[1].bias)
 
     # --- normalisation -----------------------------------------------------------------------------
-    def normalize(self, traj: torch.Tensor) -> torch.Tensor:
-        """Metres/radians [..., 3] -> [-1, 1] by the NAVSIM min-max statistics (not clamped)."""
-        return 2 * (traj - self.norm_min) / self.norm_range - 1
+    def prior(self, ego_status: torch.Tensor) -> torch.Tensor:
+        """[B, T, A] the part of the trajectory the DiT does not denoise: zeros for target "absolute"; for
+        "cv-residual" the constant-velocity poses (vx t_k, vy t_k, 0) of ego_status[:, 4:6] (m/s, current
+        frame) at t_k = k * pose_interval_s."""
+        b = ego_status.shape[0]
+        if self.cfg.target == "absolute":
+            return ego_status.new_zeros(b, self.cfg.horizon, self.cfg.action_dim)
+        xy = ego_status[:, None, 4:6] * self.pose_times[None, :, None]
+        return F.pad(xy, (0, self.cfg.action_dim - 2))
 
-    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
-        return (x + 1) / 2 * self.norm_range + self.norm_min
+    def normalize(self, traj: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        """Metres/radians [B, T, 3] -> the DiT's space: (traj - prior) min-max mapped to [-1, 1] (not clamped)."""
+        return 2 * (traj - self.prior(ego_status) - self.norm_min) / self.norm_range - 1
+
+    def denormalize(self, x: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        return (x + 1) / 2 * self.norm_range + self.norm_min + self.prior(ego_status)
 
     # --- conditioning ------------------------------------------------------------------------------
     def encode_scene(self, h: torch.Tensor) -> SceneCache:
@@ -366,7 +380,16 @@ class TrajectoryHead(nn.Module):
                      ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
         """Predicted epsilon [B, T, A] for normalised noisy actions x_t [B, T, A] at integer step t."""
         t = self._step_tensor(t, x_t)
-        return self._eps(x_t, t, scene, self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+        out = self._eps(x_t, t, scene, self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+        return self.as_eps(x_t, out, t)
+
+    def as_eps(self, x_t: torch.Tensor, out: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The DiT output [B, T, A] as eps: itself for prediction "eps"; for "sample" (out = x0 estimate)
+        eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)."""
+        if self.cfg.prediction == "eps":
+            return out
+        abar = self.alphas_cumprod[t][:, None, None]
+        return (x_t - abar.sqrt() * out) / (1 - abar).sqrt()
 
     @staticmethod
     def _step_tensor(t: torch.Tensor | int, x_t: torch.Tensor) -> torch.Tensor:
@@ -389,15 +412,18 @@ class TrajectoryHead(nn.Module):
         x = noise_init
         for i, step in enumerate(self.steps):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
-            eps = self._eps(x, t, scene, ego_emb, his_emb)
+            eps = self.as_eps(x, self._eps(x, t, scene, ego_emb, his_emb), t)
             x = ddim_update(x, eps, step, noise_steps[:, i], self.cfg.noise_clip)
-        return self.denormalize(x.clamp(-1.0, 1.0))
+        return self.denormalize(x.clamp(-1.0, 1.0), ego_status)
 
     def training_loss(self, h: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
                       target: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """Epsilon-prediction MSE. target [B, T, A] metres/radians; t int64 [B] in [0, train_steps); noise
-        [B, T, A] ~ N(0, I). x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise with x0 the normalised target."""
+        """MSE of the DiT output against eps (prediction "eps") or the normalised target x0 ("sample"). target [B, T, A] metres/radians; t int64 [B] in [0, train_steps); noise
+        [B, T, A] ~ N(0, I). x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise with x0 the normalised target
+        (`normalize`: minus the prior for target "cv-residual")."""
         abar = self.alphas_cumprod[t][:, None, None]
-        x_t = abar.sqrt() * self.normalize(target) + (1 - abar).sqrt() * noise
-        eps = self.denoise_step(x_t, t, self.encode_scene(h), ego_status, history)
-        return F.mse_loss(eps, noise)
+        x0 = self.normalize(target, ego_status)
+        x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+        t = self._step_tensor(t, x_t)
+        out = self._eps(x_t, t, self.encode_scene(h), self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+        return F.mse_loss(out, noise if self.cfg.prediction == "eps" else x0)

@@ -8,13 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from models.config import tiny, wan22_ti2v_5b
+from models.config import HeadConfig, tiny, wan22_ti2v_5b
 from models.head import (DDIMStep, TrajectoryHead, cos_first_embedding, cosine_alphas_cumprod, ddim_steps,
                          ddim_update, sin_first_embedding)
 
 
 def _head(eta: float = 0.0, seed: int = 0, randomize_adaln: bool = True) -> TrajectoryHead:
-    cfg = dataclasses.replace(tiny().head, ddim_eta=eta)
+    # ReCogDrive's recipe (absolute poses, NAVSIM box, eps), which the hand computations below spell out;
+    # the tiny preset's own target ("cv-residual") and prediction ("sample") have tests of their own
+    cfg = dataclasses.replace(tiny().head, ddim_eta=eta, target="absolute", prediction="eps",
+                              norm_min=HeadConfig.norm_min, norm_range=HeadConfig.norm_range)
     torch.manual_seed(seed)
     head = TrajectoryHead(tiny().backbone.dim, cfg).eval()
     if randomize_adaln:  # zero-init adaLN gates would hide the attention paths
@@ -182,13 +185,51 @@ def test_training_loss_is_eps_mse_and_differentiable():
     t = torch.tensor([3, 71])
     loss = head.training_loss(h, ego, hist, target, t, n0)
     abar = head.alphas_cumprod[t][:, None, None]
-    x_t = abar.sqrt() * head.normalize(target) + (1 - abar).sqrt() * n0
+    x_t = abar.sqrt() * head.normalize(target, ego) + (1 - abar).sqrt() * n0
     eps = head.denoise_step(x_t, t, head.encode_scene(h), ego, hist)
     assert loss.item() == pytest.approx(((eps - n0) ** 2).mean().item(), rel=1e-6)
     loss.backward()
     assert head.proj.weight.grad is not None and torch.isfinite(head.proj.weight.grad).all()
-    np.testing.assert_allclose(head.denormalize(head.normalize(target)).detach().numpy(), target.numpy(),
+    np.testing.assert_allclose(head.denormalize(head.normalize(target, ego), ego).detach().numpy(), target.numpy(),
                                atol=1e-5)
+
+
+def test_cv_residual_target_subtracts_the_constant_velocity_poses():
+    """target "cv-residual": the DiT sees (poses - (vx t_k, vy t_k, 0)) in the residual box; a trajectory that
+    is exactly the constant-velocity extrapolation maps to the residual box's image of 0."""
+    cfg = dataclasses.replace(_head().cfg, target="cv-residual")
+    head = TrajectoryHead(tiny().backbone.dim, cfg)
+    ego = torch.zeros(2, 8)
+    ego[:, 4:6] = torch.tensor([[20.0, 0.5], [3.0, -1.0]])
+    t = torch.arange(1, 9, dtype=torch.float32) * 0.5
+    cv = torch.stack([ego[:, None, 4] * t, ego[:, None, 5] * t, torch.zeros(2, 8)], dim=-1)
+    torch.testing.assert_close(head.prior(ego), cv)
+    lo, rng = (torch.tensor(v) for v in cfg.target_box)
+    torch.testing.assert_close(head.normalize(cv, ego), (2 * (0 - lo) / rng - 1).expand(2, 8, 3))
+    traj = cv + torch.randn(2, 8, 3)
+    torch.testing.assert_close(head.denormalize(head.normalize(traj, ego), ego), traj)
+    assert cfg.target_box == (cfg.residual_min, cfg.residual_range)
+    with pytest.raises(ValueError, match="head.target"):
+        dataclasses.replace(cfg, target="delta")
+
+
+def test_sample_prediction_is_turned_into_the_eps_of_the_same_ddim_update():
+    """prediction "sample": the DiT output is an x0 estimate; as_eps(x_t, x0, t) recovers the noise exactly
+    when the estimate is right, and the loss is the MSE against the normalised target, not the noise."""
+    cfg = dataclasses.replace(_head().cfg, prediction="sample")
+    head = TrajectoryHead(tiny().backbone.dim, cfg)
+    h, ego, hist, n0, _ = _inputs()
+    target = torch.tensor([[2.0 * k, 0.1 * k, 0.01 * k] for k in range(1, 9)]).expand(2, 8, 3)
+    t = torch.tensor([3, 71])
+    x0 = head.normalize(target, ego)
+    abar = head.alphas_cumprod[t][:, None, None]
+    x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * n0
+    torch.testing.assert_close(head.as_eps(x_t, x0, t), n0, atol=1e-5, rtol=1e-5)
+    out = head._eps(x_t, t, head.encode_scene(h), head.ego_status_encoder(ego), head.his_traj_encoder(hist))
+    assert head.training_loss(h, ego, hist, target, t, n0).item() == pytest.approx(((out - x0) ** 2).mean().item(), rel=1e-6)
+    torch.testing.assert_close(head.denoise_step(x_t, t, head.encode_scene(h), ego, hist), head.as_eps(x_t, out, t))
+    with pytest.raises(ValueError, match="head.prediction"):
+        dataclasses.replace(cfg, prediction="v")
 
 
 class _Sampler(torch.nn.Module):
