@@ -363,8 +363,9 @@ class TrajectoryHead(nn.Module):
         kv = [block.attn.key_value(tokens) for block in self.model.transformer_blocks if block.cross]
         return SceneCache(tokens=tokens, mean=tokens.mean(dim=1, keepdim=True), kv=kv)
 
-    def _eps(self, x_t: torch.Tensor, t: torch.Tensor, scene: SceneCache, ego_emb: torch.Tensor,
+    def _dit(self, x_t: torch.Tensor, t: torch.Tensor, scene: SceneCache, ego_emb: torch.Tensor,
              his_emb: torch.Tensor) -> torch.Tensor:
+        """The raw DiT output [B, T, A] (eps or x0, cfg.prediction) from the embedded ego state and history."""
         T = x_t.shape[1]
         act = self.action_encoder(x_t, t) + self.position_embedding.weight[:T]
         fused = torch.cat([his_emb[:, None, :].expand(-1, T, -1), scene.mean.expand(-1, T, -1), act], dim=-1)
@@ -376,12 +377,16 @@ class TrajectoryHead(nn.Module):
             x = block(x, c, cos, sin, next(cross_kv) if block.cross else None)
         return self.action_decoder(self.model.final_layer(x, c))
 
+    def dit_output(self, x_t: torch.Tensor, t: torch.Tensor, scene: SceneCache, ego_status: torch.Tensor,
+                   history: torch.Tensor) -> torch.Tensor:
+        """The raw DiT output [B, T, A] for normalised noisy actions x_t at int64 steps t [B]."""
+        return self._dit(x_t, t, scene, self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+
     def denoise_step(self, x_t: torch.Tensor, t: torch.Tensor | int, scene: SceneCache,
                      ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
         """Predicted epsilon [B, T, A] for normalised noisy actions x_t [B, T, A] at integer step t."""
         t = self._step_tensor(t, x_t)
-        out = self._eps(x_t, t, scene, self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
-        return self.as_eps(x_t, out, t)
+        return self.as_eps(x_t, self.dit_output(x_t, t, scene, ego_status, history), t)
 
     def as_eps(self, x_t: torch.Tensor, out: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The DiT output [B, T, A] as eps: itself for prediction "eps"; for "sample" (out = x0 estimate)
@@ -412,18 +417,18 @@ class TrajectoryHead(nn.Module):
         x = noise_init
         for i, step in enumerate(self.steps):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
-            eps = self.as_eps(x, self._eps(x, t, scene, ego_emb, his_emb), t)
+            eps = self.as_eps(x, self._dit(x, t, scene, ego_emb, his_emb), t)
             x = ddim_update(x, eps, step, noise_steps[:, i], self.cfg.noise_clip)
         return self.denormalize(x.clamp(-1.0, 1.0), ego_status)
 
     def training_loss(self, h: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
                       target: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """MSE of the DiT output against eps (prediction "eps") or the normalised target x0 ("sample"). target [B, T, A] metres/radians; t int64 [B] in [0, train_steps); noise
-        [B, T, A] ~ N(0, I). x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise with x0 the normalised target
-        (`normalize`: minus the prior for target "cv-residual")."""
+        """MSE of the DiT output against eps (prediction "eps") or the normalised target x0 ("sample").
+        target [B, T, A] metres/radians; t int64 [B] in [0, train_steps); noise [B, T, A] ~ N(0, I).
+        x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise with x0 the normalised target (`normalize`: minus
+        the prior for target "cv-residual")."""
         abar = self.alphas_cumprod[t][:, None, None]
         x0 = self.normalize(target, ego_status)
         x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * noise
-        t = self._step_tensor(t, x_t)
-        out = self._eps(x_t, t, self.encode_scene(h), self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+        out = self.dit_output(x_t, self._step_tensor(t, x_t), self.encode_scene(h), ego_status, history)
         return F.mse_loss(out, noise if self.cfg.prediction == "eps" else x0)

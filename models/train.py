@@ -381,7 +381,7 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         trajs = perturbations(scenes[i], rng)
         pool.add(i, trajs, evaluate_components(scenes[i], trajs)[0])
     pool_t = pool.tensors()
-    feature_std = feats.exit_hidden[:512].std(dim=(0, 2, 3))  # [E], from the first (up to) 512 scenes
+    feature_std = feats.exit_hidden[:512].std(dim=(0, 2, 3)) if tc.feature_noise else None  # [E], first <= 512 scenes
     sample_at = {round(tc.steps * (k + 1) / tc.head_sample_points) for k in range(tc.head_sample_points)}
     log: list[StepLog] = []
     n = len(feats)

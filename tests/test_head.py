@@ -225,7 +225,7 @@ def test_sample_prediction_is_turned_into_the_eps_of_the_same_ddim_update():
     abar = head.alphas_cumprod[t][:, None, None]
     x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * n0
     torch.testing.assert_close(head.as_eps(x_t, x0, t), n0, atol=1e-5, rtol=1e-5)
-    out = head._eps(x_t, t, head.encode_scene(h), head.ego_status_encoder(ego), head.his_traj_encoder(hist))
+    out = head.dit_output(x_t, t, head.encode_scene(h), ego, hist)
     assert head.training_loss(h, ego, hist, target, t, n0).item() == pytest.approx(((out - x0) ** 2).mean().item(), rel=1e-6)
     torch.testing.assert_close(head.denoise_step(x_t, t, head.encode_scene(h), ego, hist), head.as_eps(x_t, out, t))
     with pytest.raises(ValueError, match="head.prediction"):
