@@ -12,6 +12,12 @@ checkpoint's config must equal its random-init base preset (models/checkpoint.py
 
 Loss: L1 + MSE of the reconstruction in [-1, 1] plus latent_penalty * mean(mu^2). Frames: every camera
 frame of a scene (current and 8 future). PSNR is on uint8 frames: 10 log10(255^2 / MSE), decode clamped.
+
+Decoder-only fine-tune (`decoder_only`, `awam train --stage autoencoder --init CKPT --decoder-only`): the
+encoder and the stored latent statistics stay as they are (so the video DiT and the heads trained on
+those latents stay valid); only `image_encoder.decoder.*` trains, on decode(encode(x) + latent_noise * n),
+n ~ N(0, I) on the normalised latent, L1 + MSE against x. The noise teaches the decoder to decode the
+imperfect latents the sampler produces (imagined frames), not only the encoder's own.
 """
 from __future__ import annotations
 
@@ -41,6 +47,15 @@ class AutoencoderConfig:
     stats_frames: int = 4000
     """Training frames (evenly spaced) over which latent_mean / latent_std are measured."""
     seed: int = 0
+    decoder_only: bool = False
+    """Train image_encoder.decoder.* only; the encoder and latent statistics are kept (not re-measured)."""
+    latent_noise: float = 0.0
+    """decoder_only: std of the Gaussian noise added to the normalised latents before decoding."""
+
+    def __post_init__(self):
+        if self.latent_noise < 0 or (self.latent_noise > 0 and not self.decoder_only):
+            raise ValueError(f"latent_noise {self.latent_noise}: must be >= 0, and > 0 only with decoder_only "
+                             "(the noise is on the normalised latent, which needs fixed statistics)")
 
 
 def frames_of(scene) -> np.ndarray:
@@ -87,6 +102,19 @@ def reconstruction_loss(encoder, images: torch.Tensor, latent_penalty: float) ->
     penalty = mu.pow(2).mean()
     info = {"l1": float(l1.detach()), "mse": float(l2.detach()), "mu2": float(penalty.detach())}
     return l1 + l2 + latent_penalty * penalty, info
+
+
+def decoder_loss(encoder, images: torch.Tensor, latent_noise: float,
+                 generator: torch.Generator) -> tuple[torch.Tensor, dict]:
+    """L1 + MSE of decode(encode(images) + latent_noise * n) against images [B, 3, H, W] in [-1, 1]; the
+    encoder runs without gradient; n [B, z, 1, h, w] is drawn from `generator`."""
+    with torch.no_grad():
+        z = encoder.encode(images)
+    if latent_noise:
+        z = z + latent_noise * torch.randn(z.shape, generator=generator)
+    recon = encoder.decode(z)[:, :, 0]
+    l1, l2 = F.l1_loss(recon, images), F.mse_loss(recon, images)
+    return l1 + l2, {"l1": float(l1.detach()), "mse": float(l2.detach())}
 
 
 def random_crops(frames_uint8: np.ndarray, index: np.ndarray, crop: tuple[int, int], rng) -> np.ndarray:
@@ -142,19 +170,24 @@ def train_autoencoder(model, frames_uint8: np.ndarray, cfg: AutoencoderConfig, *
                       save_every: int = 100, stop_after: int | None = None, stop_file=None, show_progress: bool = True):
     """Train model.image_encoder (an AdaptiveWAM's) on uint8 frames [N, H, W, 3]; then measure and store the
     latent statistics of the weights reached (also when this call stopped early: they are not part of the
-    resume point and are measured again at the end of a resumed run). Returns (loss log, steps done)."""
+    resume point and are measured again at the end of a resumed run). With cfg.decoder_only only the decoder
+    trains (decoder_loss) and the statistics are kept. Returns (loss log, steps done)."""
     import dataclasses
 
     from models.train_state import run_loop
 
     encoder = model.image_encoder
-    params = {TRAINABLE_PREFIX + n: p for n, p in encoder.named_parameters() if p.requires_grad}
+    prefix = "decoder." if cfg.decoder_only else ""
+    params = {TRAINABLE_PREFIX + n: p for n, p in encoder.named_parameters()
+              if p.requires_grad and n.startswith(prefix)}
     optimizer = torch.optim.AdamW(params.values(), lr=cfg.lr, weight_decay=0.0)
 
     def loss_fn(step, rng, generator):
         index = rng.integers(0, len(frames_uint8), cfg.batch)
-        batch = random_crops(frames_uint8, index, cfg.crop, rng)
-        return reconstruction_loss(encoder, to_model_input(batch), cfg.latent_penalty)
+        batch = to_model_input(random_crops(frames_uint8, index, cfg.crop, rng))
+        if cfg.decoder_only:
+            return decoder_loss(encoder, batch, cfg.latent_noise, generator)
+        return reconstruction_loss(encoder, batch, cfg.latent_penalty)
 
     encoder.train()
     log, done = run_loop(stage="autoencoder", config=dataclasses.asdict(cfg), steps=cfg.steps, params=params,
@@ -163,7 +196,7 @@ def train_autoencoder(model, frames_uint8: np.ndarray, cfg: AutoencoderConfig, *
                          loss_fn=loss_fn, grad_clip=cfg.grad_clip, stop_after=stop_after,
                          stop_file=stop_file, show_progress=show_progress)
     encoder.eval()
-    if done > 0:
+    if done > 0 and not cfg.decoder_only:
         pick = np.linspace(0, len(frames_uint8) - 1, min(cfg.stats_frames, len(frames_uint8))).round().astype(int)
         set_latent_stats(encoder, *measure_latent_stats(encoder, frames_uint8[pick]))
     return log, done

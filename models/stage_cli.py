@@ -21,6 +21,7 @@ STAGE_DEFAULTS = {
     "autoencoder": {"steps": 3000, "batch": 32, "lr": 2e-3},
     "video": {"steps": 2000, "batch": 32, "lr": 5e-4},
 }
+DECODER_ONLY_DEFAULTS = {"steps": 2000, "lr": 5e-4}
 IMAGINE_FRAMES_S = (2.0, 4.0)
 
 
@@ -34,7 +35,10 @@ def overlap_message(train, val) -> str | None:
 
 def apply_defaults(args) -> None:
     """Fill --steps/--batch/--lr left unset with the stage's defaults."""
-    for key, value in STAGE_DEFAULTS[args.stage].items():
+    defaults = dict(STAGE_DEFAULTS[args.stage])
+    if args.stage == "autoencoder" and getattr(args, "decoder_only", False):
+        defaults.update(DECODER_ONLY_DEFAULTS)
+    for key, value in defaults.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
 
@@ -51,11 +55,11 @@ def _slim(scene, keep_all_frames: bool):
                            ego_history=scene.ego_history, frames=frames)
 
 
-def load_slim(directory: str, limit: int | None, label: str, keep_all_frames: bool) -> list:
+def load_slim(directory: str, limit: int | None, label: str, keep_all_frames: bool, skip: int = 0) -> list:
     from scenes.io import load_scene, scene_paths
     from scenes.progress import progress
 
-    paths = scene_paths(directory)[:limit]
+    paths = scene_paths(directory)[skip:][:limit]
     if not paths:
         raise ValueError(f"{directory}: no scene files")
     return [_slim(load_scene(p), keep_all_frames) for p in progress(paths, len(paths), f"load {label}")]
@@ -67,7 +71,7 @@ def scene_summary(directory: str, scenes) -> dict:
             "first": scenes[0].scene_id, "last": scenes[-1].scene_id}
 
 
-def imagine_metrics(model, val, seed: int = 0) -> dict:
+def imagine_metrics(model, val, seed: int = 0, guidance: float | None = None) -> dict:
     """Imagined vs real future frames at 2 s and 4 s on the val scenes (PSNR dB, mean over scenes), beside
     the copy-the-current-frame baseline and the autoencoder's own ceiling (decode(encode(truth)))."""
     import numpy as np
@@ -77,8 +81,9 @@ def imagine_metrics(model, val, seed: int = 0) -> dict:
     from models.imagine import DEFAULT_GUIDANCE, imagine_scenes
     from runtime.video import psnr
 
-    imagined = imagine_scenes(model, val, seed=seed)
-    out = {"scenes": len(val), "guidance": DEFAULT_GUIDANCE, "noise_seed": seed}
+    guidance = DEFAULT_GUIDANCE if guidance is None else float(guidance)
+    imagined = imagine_scenes(model, val, seed=seed, guidance=guidance)
+    out = {"scenes": len(val), "guidance": guidance, "noise_seed": seed}
     for k, t_s in enumerate(IMAGINE_FRAMES_S):
         truth = np.stack([s.frames[k + 1] for s in val])
         with torch.no_grad():
@@ -105,7 +110,14 @@ def run_stage(args) -> int:
     base = "random-init:tiny:0"
     video = args.stage == "video"
     try:
-        if video:
+        if args.stage == "autoencoder" and (args.decoder_only or args.init):
+            if not (args.decoder_only and args.init):
+                raise ValueError("--stage autoencoder trains from the seeded base; --init CKPT goes with "
+                                 "--decoder-only (fine-tune the decoder of CKPT), and --decoder-only needs --init")
+            model = load_checkpoint(args.init)
+            if "image_encoder.latent_std" not in _overlay_keys(args.init):
+                raise ValueError(f"--init {args.init}: holds no trained image encoder (image_encoder.latent_std)")
+        elif video:
             if not args.init:
                 raise ValueError("--stage video needs --init CKPT (the autoencoder stage's checkpoint)")
             model = load_checkpoint(args.init)
@@ -114,7 +126,7 @@ def run_stage(args) -> int:
         else:
             model = random_init_model(*parse_random_init(base))
         train = load_slim(args.scenes, args.max_scenes, "train", keep_all_frames=not video)
-        val = load_slim(args.val, args.max_val, "val", keep_all_frames=not video)
+        val = load_slim(args.val, args.max_val, "val", keep_all_frames=not video, skip=args.val_from)
     except (SceneFileError, ValueError, CheckpointError) as exc:
         print(f"awam train: {exc}", file=sys.stderr)
         return 2
@@ -136,6 +148,7 @@ def run_stage(args) -> int:
         print(f"\ninterrupted; resume point {state_file}: run the same command to continue", file=sys.stderr)
         return 130
     train_cfg, log, metrics, keys, done = result
+    base = _overlay_base(args.init) if args.init else base
     path = save_overlay_checkpoint(model, base, keys, out)
     record = {
         "stage": args.stage, "command": command_line(), "base": base, "init": args.init,
@@ -168,6 +181,12 @@ def _overlay_keys(path) -> set:
     return set(read_header(path)[1])
 
 
+def _overlay_base(path) -> str:
+    """The `random-init:PRESET:SEED` base an overlay checkpoint was written on."""
+    from models.checkpoint import read_header_metadata
+    return read_header_metadata(path)[2]["base"]
+
+
 def _autoencoder(args, model, train, val, state_file):
     import dataclasses
 
@@ -176,7 +195,8 @@ def _autoencoder(args, model, train, val, state_file):
     from models.autoencoder import AutoencoderConfig, evaluate, train_autoencoder
 
     frames = np.concatenate([s.frames for s in train])
-    cfg = AutoencoderConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+    cfg = AutoencoderConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                            decoder_only=args.decoder_only, latent_noise=args.latent_noise)
     log, done = train_autoencoder(model, frames, cfg, state_file=state_file, save_every=args.save_every,
                                   stop_after=args.stop_after, stop_file=stop_file_path(args.out))
     val_frames = np.concatenate([s.frames for s in val])
@@ -185,6 +205,11 @@ def _autoencoder(args, model, train, val, state_file):
                "latent_mean": [round(float(v), 5) for v in model.image_encoder.latent_mean],
                "latent_std": [round(float(v), 5) for v in model.image_encoder.latent_std]}
     keys = [k for k in model.state_dict() if k.startswith("image_encoder.")]
+    if args.init:  # decoder-only: the overlay keeps everything --init carried (world model, heads)
+        carried = _overlay_keys(args.init)
+        keys = [k for k in model.state_dict() if k in carried or k.startswith("image_encoder.")]
+        if "backbone.blocks.0.self_attn.q.weight" in carried:
+            metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val], guidance=args.guidance)
     return dataclasses.asdict(cfg), log, metrics, keys, done
 
 
@@ -204,6 +229,6 @@ def _video(args, model, train, val, state_file):
     log, done = train_video(model, train_data, cfg, state_file=state_file, save_every=args.save_every,
                             stop_after=args.stop_after, stop_file=stop_file_path(args.out))
     metrics = validation_loss(model, val_data, model.cfg.noise, sigma_indices=(5, 17, 30))
-    metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val])
+    metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val], guidance=args.guidance)
     keys = [k for k in model.state_dict() if k.startswith(("image_encoder.", "backbone.", "text_encoder."))]
     return dataclasses.asdict(cfg), log, metrics, keys, done

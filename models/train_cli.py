@@ -31,6 +31,8 @@ example:
 world-model pre-training (resumable: run the same command again after a kill):
   awam train --stage autoencoder --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/ae.safetensors
   awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/w.safetensors
+  awam train --stage autoencoder --init /tmp/w.safetensors --decoder-only --latent-noise 0.3 \
+      --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/w-dec.safetensors --steps 1000 --lr 5e-4
 """
 
 STAGES = ("heads", "grpo", "ego-mlp", "eval", "autoencoder", "video")
@@ -80,6 +82,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="autoencoder / video: write the resume point <out>.state.pt every N steps (default: 50)")
     parser.add_argument("--stop-after", type=int, default=None, metavar="N",
                         help="autoencoder / video: stop after N total steps (resume later with the same command)")
+    parser.add_argument("--decoder-only", action="store_true",
+                        help="--stage autoencoder: fine-tune only the decoder of --init (encoder, latent statistics, "
+                             "DiT and heads kept)")
+    parser.add_argument("--latent-noise", type=float, default=0.0, metavar="F",
+                        help="--decoder-only: Gaussian noise of std F on the normalised latents before decoding "
+                             "(default: 0)")
+    parser.add_argument("--guidance", type=float, default=None, metavar="G",
+                        help="video / decoder-only: CFG scale of the imagine metrics at the end (default: Wan's 5.0)")
     parser.add_argument("--imagine-val", type=int, default=50, metavar="N",
                         help="--stage video: val scenes imagined for the PSNR at the end (default: 50)")
 
@@ -92,6 +102,8 @@ def _check(args) -> None:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
     if args.stage in ("grpo", "eval") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
+    if args.latent_noise < 0 or (args.guidance is not None and not args.guidance >= 0):
+        raise ValueError("--latent-noise and --guidance must be >= 0")
     if args.val_from < 0:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):

@@ -231,3 +231,54 @@ def test_resume_point_of_another_config_is_refused(tmp_path):
     with pytest.raises(TrainStateError, match="another config"):
         train_autoencoder(random_init_model("tiny", 0), frames, AutoencoderConfig(steps=2, batch=2, seed=1),
                           state_file=state, show_progress=False)
+
+
+def test_decoder_only_fine_tune_trains_the_decoder_and_keeps_encoder_and_latent_statistics():
+    from models.autoencoder import AutoencoderConfig, train_autoencoder
+    from models.checkpoint import random_init_model
+
+    model = random_init_model("tiny", 0)
+    before = {k: v.clone() for k, v in model.image_encoder.state_dict().items()}
+    log, done = train_autoencoder(model, smooth_frames(4), AutoencoderConfig(steps=3, batch=2, decoder_only=True,
+                                                                             latent_noise=0.3, warmup_steps=1),
+                                  show_progress=False)
+    assert done == 3 and "mse" in log[-1]
+    after = model.image_encoder.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("decoder.") for k in changed), sorted(changed)
+    assert torch.equal(after["latent_mean"], before["latent_mean"]) and torch.equal(after["latent_std"], before["latent_std"])
+
+
+def test_latent_noise_without_decoder_only_is_refused():
+    from models.autoencoder import AutoencoderConfig
+
+    with pytest.raises(ValueError, match="decoder_only"):
+        AutoencoderConfig(latent_noise=0.3)
+
+
+@pytest.mark.parametrize("flags", [["--decoder-only"], ["--init", "models/default/tiny-default.safetensors"]])
+def test_autoencoder_stage_takes_init_only_with_decoder_only(tmp_path, flags):
+    proc = subprocess.run([sys.executable, "-m", "awam", "train", "--stage", "autoencoder", *flags,
+                           "--scenes", str(FIXTURES), "--val", str(FIXTURES), "--out", str(tmp_path / "d.safetensors")],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr
+    assert "--decoder-only" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_decoder_only_stage_writes_the_init_model_with_a_new_decoder(tmp_path):
+    from models.checkpoint import load_checkpoint
+
+    init = ROOT / "models" / "default" / "tiny-default.safetensors"
+    out = tmp_path / "dec.safetensors"
+    proc = subprocess.run([sys.executable, "-m", "awam", "train", "--stage", "autoencoder", "--init", str(init),
+                           "--decoder-only", "--latent-noise", "0.3", "--steps", "2", "--batch", "2",
+                           "--scenes", str(FIXTURES), "--max-scenes", "2", "--val", str(FIXTURES), "--val-from", "2",
+                           "--max-val", "1", "--imagine-val", "1", "--guidance", "1", "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    a, b = load_checkpoint(init).state_dict(), load_checkpoint(out).state_dict()
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.startswith("image_encoder.decoder.") for k in changed), sorted(changed)[:5]
+    import json
+    record = json.loads((tmp_path / "dec.json").read_text())[-1]
+    assert record["train_config"]["decoder_only"] and record["val_metrics"]["imagine"]["guidance"] == 1.0
