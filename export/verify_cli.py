@@ -1,6 +1,9 @@
 """`awam verify BUNDLE [--checkpoint CKPT] [--seeds N] [--json]`.
 
 With --checkpoint: PyTorch against onnxruntime per graph and end to end (export.verify; imports torch).
+With --checkpoint CKPT --adapter DIR the PyTorch side is CKPT with the peft LoRA adapter DIR injected
+unmerged (models.lora.load_adapter): a bundle exported from the merged checkpoint of `awam train --stage
+lora` is compared with the model before the merge.
 Without: the bundle against its own fixtures with the runtime alone (runtime.fixtures_check; torch is
 never imported on this path), what a vehicle-side CI runs. Exit status: 0 pass, 1 beyond tolerances,
 2 refused (bad bundle, bad model, bad arguments).
@@ -18,6 +21,7 @@ EPILOG = """\
 examples:
   awam verify B --checkpoint random-init:tiny:0      # PyTorch vs onnxruntime
   awam verify B --checkpoint model.safetensors --seeds 4 --json
+  awam verify B --checkpoint L.unmerged.safetensors --adapter L.adapter  # merged export vs unmerged LoRA
   awam verify B                                      # fixtures only, no torch needed
   awam verify B2 --against B --scenes DIR            # a variant vs its fp32 parent on the task
 """
@@ -29,6 +33,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bundle", metavar="BUNDLE", help="bundle directory written by awam export")
     parser.add_argument("--checkpoint", metavar="CKPT",
                         help="the model the bundle was exported from: a checkpoint or random-init:PRESET:SEED")
+    parser.add_argument("--adapter", metavar="DIR",
+                        help="with --checkpoint: a peft LoRA adapter directory injected unmerged into the PyTorch "
+                             "model (the bundle is the merged export)")
     parser.add_argument("--seeds", type=int, default=2, metavar="N",
                         help="fresh seeded frames besides the fixtures (with --checkpoint; default: 2)")
     parser.add_argument("--trajectory-tol-m", type=float, default=0.01,
@@ -57,6 +64,9 @@ def run(args) -> int:
     trust = trust_kwargs(args, "awam verify")
     if args.against is not None:
         return _run_against(args, trust)
+    if args.adapter is not None and args.checkpoint is None:
+        print("awam verify: --adapter needs --checkpoint (the model the adapter applies to)", file=sys.stderr)
+        return 2
     if args.checkpoint is None:
         from runtime.fixtures_check import check_bundle_fixtures, format_report
 
@@ -76,12 +86,18 @@ def run(args) -> int:
         return 2
     from export.reference import ModelSourceError, load_model
     from export.verify import VerifyError, format_report, verify_bundle
+    from models.safetensors_loader import CheckpointError
 
     try:
         model, source = load_model(args.checkpoint)
+        if args.adapter is not None:
+            from models.lora import load_adapter
+
+            model = load_adapter(model, args.adapter)
+            source = f"{source} + peft adapter {args.adapter} (unmerged)"
         report = verify_bundle(args.bundle, model, source, seeds=args.seeds, traj_tol_m=args.trajectory_tol_m,
                                q_tol=args.q_tol, progress_stream=sys.stderr, trust=trust)
-    except (ModelSourceError, VerifyError) as exc:
+    except (ModelSourceError, VerifyError, CheckpointError) as exc:
         print(f"awam verify: {exc}", file=sys.stderr)
         return 2
     except BundleError as exc:

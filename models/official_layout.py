@@ -28,7 +28,7 @@ from models.awam import build_component
 from models.backbone import WanBackbone, WanBlock
 from models.composed import meta_model, planner_prefixes
 from models.config import AWAMConfig
-from models.peft_adapter import CONFIG_NAME, KEY_PREFIX, WEIGHTS_NAME, linear_shapes, targeted
+from models.peft_adapter import CONFIG_NAME, KEY_PREFIX, WEIGHTS_NAME, linear_shapes, lora_adapter_config, targeted
 from models.safetensors_loader import INDEX_NAME
 
 LORA_TARGETS = ("q", "k", "v", "o")
@@ -113,10 +113,7 @@ def write_lora_adapter(cfg: AWAMConfig, seed: int, directory, rank: int = 16, al
             tensors[f"{KEY_PREFIX}{name}.lora_A.weight"] = (torch.rand(rank, in_features, generator=gen) * 2 - 1) * bound
             tensors[f"{KEY_PREFIX}{name}.lora_B.weight"] = torch.randn(out_features, rank, generator=gen) * 0.02
     save_file(tensors, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
-    config = {"peft_type": "LORA", "task_type": None, "r": rank, "lora_alpha": alpha, "lora_dropout": 0.0,
-              "target_modules": sorted(targets), "bias": "none", "use_rslora": False, "use_dora": False,
-              "fan_in_fan_out": False, "init_lora_weights": True, "modules_to_save": None,
-              "rank_pattern": {}, "alpha_pattern": {}, "base_model_name_or_path": None, "inference_mode": True}
+    config = lora_adapter_config(rank, alpha, 0.0, targets)
     (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2), encoding="utf-8")
     return directory
 

@@ -81,6 +81,7 @@ class LoraAdapter:
         if not isinstance(use_rslora, bool):
             raise CheckpointError(f"{config_path}: use_rslora must be true or false, got {use_rslora!r}")
         self.r, self.alpha, self.targets = r, float(alpha), tuple(sorted(set(targets)))
+        self.use_rslora = use_rslora
         self.scale = self.alpha / (math.sqrt(r) if use_rslora else r)
         try:
             self._handle = safe_open(str(self.weights_path), framework="pt")
@@ -120,11 +121,16 @@ class LoraAdapter:
             got = tuple(int(n) for n in piece.get_shape())
             if got != shape:
                 raise CheckpointError(f"{self.weights_path}: tensor '{key}' has shape {list(got)}, expected "
-                                      f"{list(shape)}")
+                                      f"{list(shape)} (the Linear's features and r = {self.r} of {CONFIG_NAME})")
             if piece.get_dtype() not in ("F32", "F16", "BF16"):
                 raise CheckpointError(f"{self.weights_path}: tensor '{key}' has dtype {piece.get_dtype()}, "
                                       f"expected F32, F16 or BF16")
         return {key[len(KEY_PREFIX):-len(".lora_A.weight")] for key in table if key.endswith(".lora_A.weight")}
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Every adapter tensor as float32 under its peft key without the prefix
+        (`blocks.0.self_attn.q.lora_A.weight`); call after `check`."""
+        return {key[len(KEY_PREFIX):]: self._handle.get_tensor(key).float() for key in sorted(self._keys)}
 
     def delta(self, module_path: str) -> torch.Tensor:
         """scale * (B @ A) float32 [out, in] for one targeted Linear (its weight's key minus '.weight')."""
@@ -135,6 +141,14 @@ class LoraAdapter:
     def merge(self, module_path: str, weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """W + scale * B @ A, in float32, cast to `dtype`."""
         return (weight.float() + self.delta(module_path)).to(dtype)
+
+
+def lora_adapter_config(rank: int, alpha: float, dropout: float, targets) -> dict:
+    """adapter_config.json of a plain LoRA adapter as peft 0.21 writes it (the fields `LoraAdapter` reads)."""
+    return {"peft_type": "LORA", "task_type": None, "r": int(rank), "lora_alpha": alpha, "lora_dropout": dropout,
+            "target_modules": sorted(targets), "bias": "none", "use_rslora": False, "use_dora": False,
+            "fan_in_fan_out": False, "init_lora_weights": True, "modules_to_save": None, "rank_pattern": {},
+            "alpha_pattern": {}, "base_model_name_or_path": None, "inference_mode": True}
 
 
 def linear_shapes(module: nn.Module, prefix: str = "") -> dict[str, tuple[int, int]]:

@@ -103,43 +103,63 @@ class SceneFeatures:
         return self.exit_hidden.shape[0]
 
 
-@torch.inference_mode()
-def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None, chunk: int = 32) -> SceneFeatures:
-    """The frozen pass of every scene: per-scene prologue (as the planner runs it), then the backbone blocks
-    batched over `chunk` scenes (the blocks treat batch rows independently; the time rows and RoPE tables
-    are the same for every scene). progress(iterable, total, label) wraps the chunk loop when given."""
+@torch.no_grad()
+def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
+    """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
+    runtime.text, the plan noise of runtime.noise.draw_plan_noise with the scene seed) and the head / scorer
+    inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
+    [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
+    The blocks treat batch rows independently and every state shares its time rows and RoPE tables, so
+    `batch_states` concatenates them into one batch."""
     from export.reference import Frame, frame_inputs
 
-    cfg = model.cfg
-    exits = tuple(cfg.exits)
+    exits = tuple(model.cfg.exits)
+    rows = {k: [] for k in ("f", "ego", "hist", "expert", "ni", "ns", "seed")}
+    states = []
+    for scene in scenes:
+        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=int(scene.seed))
+        x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(model.cfg, frame).items()
+             if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
+        text = model.text_features(x["token_ids"])
+        z0 = model.encode_image(x["backbone_image"])
+        states.append(model.prologue(None, x["video_noise"], z0=z0, text_features=text))
+        rows["f"].append(model.scorer.image_feature(x["scorer_image"])[0].clone())
+        rows["ego"].append(x["ego_status"][0])
+        rows["hist"].append(x["history"][0])
+        rows["expert"].append(torch.from_numpy(scene.expert_trajectory.astype(np.float32)))
+        rows["ni"].append(torch.stack([x[f"head_noise_init/{l}"] for l in exits]))
+        rows["ns"].append(torch.stack([x[f"head_noise_steps/{l}"] for l in exits]))
+        rows["seed"].append(int(scene.seed))
+    return states, rows
+
+
+def batch_states(states):
+    """PrologueStates of batch 1 -> one state whose tokens [N, L, D] and context [N, n, D] stack them."""
+    return dataclasses.replace(states[-1], tokens=torch.cat([s.tokens for s in states]),
+                               context=torch.cat([s.context for s in states]))
+
+
+def exit_hidden_states(model: AdaptiveWAM, state) -> list[torch.Tensor]:
+    """The hidden state [B, L, D] after each exit's block count, one backbone pass from state.tokens."""
+    hidden, done, h = [], 0, state.tokens
+    for l in model.cfg.exits:
+        h = model.run_segment(state, h, done, l)
+        done = l
+        hidden.append(h)
+    return hidden
+
+
+@torch.inference_mode()
+def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None, chunk: int = 32) -> SceneFeatures:
+    """The frozen pass of every scene: per-scene prologue (`scene_prologues`), then the backbone blocks
+    batched over `chunk` scenes. progress(iterable, total, label) wraps the chunk loop when given."""
     rows = {k: [] for k in ("h", "f", "ego", "hist", "expert", "ni", "ns", "seed")}
     starts = range(0, len(scenes), chunk)
     for start in (progress(starts, len(starts), "features") if progress else starts):
-        tokens, contexts = [], []
-        for scene in scenes[start:start + chunk]:
-            frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command,
-                          seed=int(scene.seed))
-            x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(cfg, frame).items()
-                 if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
-            text = model.text_features(x["token_ids"])
-            z0 = model.encode_image(x["backbone_image"])
-            state = model.prologue(None, x["video_noise"], z0=z0, text_features=text)
-            tokens.append(state.tokens)
-            contexts.append(state.context)
-            rows["f"].append(model.scorer.image_feature(x["scorer_image"])[0].clone())
-            rows["ego"].append(x["ego_status"][0])
-            rows["hist"].append(x["history"][0])
-            rows["expert"].append(torch.from_numpy(scene.expert_trajectory.astype(np.float32)))
-            rows["ni"].append(torch.stack([x[f"head_noise_init/{l}"] for l in exits]))
-            rows["ns"].append(torch.stack([x[f"head_noise_steps/{l}"] for l in exits]))
-            rows["seed"].append(int(scene.seed))
-        state = dataclasses.replace(state, tokens=torch.cat(tokens), context=torch.cat(contexts))
-        hidden, done, h = [], 0, state.tokens
-        for l in exits:
-            h = model.run_segment(state, h, done, l)
-            done = l
-            hidden.append(h.clone())
-        rows["h"].append(torch.stack(hidden, dim=1))
+        states, part = scene_prologues(model, scenes[start:start + chunk])
+        for k, v in part.items():
+            rows[k] += v
+        rows["h"].append(torch.stack([h.clone() for h in exit_hidden_states(model, batch_states(states))], dim=1))
     return SceneFeatures(exit_hidden=torch.cat(rows["h"]), scorer_feature=torch.stack(rows["f"]),
                          ego_status=torch.stack(rows["ego"]), history=torch.stack(rows["hist"]),
                          expert=torch.stack(rows["expert"]), head_noise_init=torch.stack(rows["ni"]),

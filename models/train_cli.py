@@ -31,9 +31,14 @@ example:
 world-model pre-training (resumable: run the same command again after a kill):
   awam train --stage autoencoder --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/ae.safetensors
   awam train --stage video --init /tmp/ae.safetensors --scenes /tmp/awam_train --val /tmp/awam_val --out /tmp/w.safetensors
+
+LoRA adaptation (resumable), from the default model or a heads-stage checkpoint: writes /tmp/l.safetensors (merged),
+/tmp/l.adapter/ (peft adapter), /tmp/l.unmerged.safetensors (its base), /tmp/l.json (docs/training.md):
+  awam train --stage lora --init models/default/tiny-default.safetensors --scenes /tmp/awam_train \
+      --val /tmp/awam_val --out /tmp/l.safetensors --steps 500 --batch 16
 """
 
-STAGES = ("heads", "grpo", "ego-mlp", "eval", "autoencoder", "video")
+STAGES = ("heads", "grpo", "ego-mlp", "eval", "autoencoder", "video", "lora")
 WORLD_MODEL_STAGES = ("autoencoder", "video")  # models/stage_cli.py
 
 
@@ -43,7 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", choices=STAGES, default="heads",
                         help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
                              "eval: validate --init, write the record only; autoencoder / video: world-model "
-                             "pre-training (models/stage_cli.py)")
+                             "pre-training (models/stage_cli.py); lora: LoRA on the backbone with the heads and the "
+                             "video loss from --init (models/lora_train.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
                         help="heads: the base to train on (e.g. the video stage's world model; default "
                              "random-init:tiny:0); grpo/eval: the imitation checkpoint; video: the autoencoder "
@@ -66,8 +72,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--head-sample-points", type=int, default=4, metavar="K",
                         help="times during training that head samples join the scorer pool (default: 4)")
     parser.add_argument("--head-sample-scenes", type=int, default=400, metavar="N",
-                        help="training scenes sampled at each of those times (default: 400)")
-    parser.add_argument("--final-scorer-steps", type=int, default=300, help="scorer-only steps at the end")
+                        help="training scenes sampled at each of those times (default: 400); lora: the first N "
+                             "training scenes of the scorer refit")
+    parser.add_argument("--final-scorer-steps", type=int, default=300, 
+                        help="scorer-only steps at the end (lora: the scorer refit; 0: not refit)")
     parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
                         help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
                              "(default: TrainConfig.feature_noise)")
@@ -77,9 +85,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
     parser.add_argument("--save-every", type=int, default=50, metavar="N",
-                        help="autoencoder / video: write the resume point <out>.state.pt every N steps (default: 50)")
+                        help="autoencoder / video / lora: write the resume point <out>.state.pt every N steps "
+                             "(default: 50)")
     parser.add_argument("--stop-after", type=int, default=None, metavar="N",
-                        help="autoencoder / video: stop after N total steps (resume later with the same command)")
+                        help="autoencoder / video / lora: stop after N total steps (resume later with the same "
+                             "command)")
+    parser.add_argument("--video-weight", type=float, default=None, metavar="W",
+                        help="--stage lora: weight of the video TI2V loss (default: LoraStageConfig.video_weight, 0.1)")
     parser.add_argument("--imagine-val", type=int, default=50, metavar="N",
                         help="--stage video: val scenes imagined for the PSNR at the end (default: 50)")
 
@@ -90,12 +102,14 @@ def _check(args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
-    if args.stage in ("grpo", "eval") and not args.init:
+    if args.stage in ("grpo", "eval", "lora") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
     if args.val_from < 0:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
+    if args.video_weight is not None and not args.video_weight >= 0:
+        raise ValueError(f"--video-weight must be >= 0, got {args.video_weight}")
     if args.feature_noise is not None and not args.feature_noise >= 0:
         raise ValueError(f"--feature-noise must be >= 0, got {args.feature_noise}")
     for name in ("max_scenes", "max_val"):
@@ -130,6 +144,9 @@ def run(args) -> int:
         return 2
     if args.stage in WORLD_MODEL_STAGES:
         return run_stage(args)
+    if args.stage == "lora":
+        from models.lora_train import run_lora_stage
+        return run_lora_stage(args)
     import dataclasses
     import datetime
     import time
