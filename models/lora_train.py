@@ -252,19 +252,12 @@ def load_scenes(directory: str, limit: int | None, skip: int, label: str) -> tup
     return scenes, np.stack(frames)
 
 
-def _sha256(path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def run_lora_stage(args) -> int:
     """The `awam train --stage lora` command (arguments of models/train_cli.py)."""
     import datetime
 
-    from models.checkpoint import CheckpointError, load_checkpoint, read_header_metadata, save_overlay_checkpoint
+    from models.checkpoint import (CheckpointError, load_checkpoint, read_header_metadata, save_overlay_checkpoint,
+                                   state_dict_sha256)
     from models.lora import add_lora, merge_lora, save_adapter_dir
     from models.stage_cli import overlap_message, scene_summary, stop_file_path
     from models.train import DEFAULT_BASE, format_metrics, scene_features, trainable_keys, validate
@@ -292,10 +285,11 @@ def run_lora_stage(args) -> int:
     if overlap:
         print(f"awam train: {overlap}", file=sys.stderr)
         return 2
+
     def summary(directory, scenes):
         return scene_summary(directory, [SimpleNamespace(scene_id=s.scene_id, split=s.split,
                                                          base_seed=int(s.meta.get("base_seed", -1))) for s in scenes])
-    run_config = {**dataclasses.asdict(cfg), "init_sha256": _sha256(args.init),
+    run_config = {**dataclasses.asdict(cfg), "init_sha256": state_dict_sha256(model.state_dict()),
                   "train_scene_ids_sha256": hashlib.sha256(json.dumps([s.scene_id for s in train]).encode()).hexdigest()}
     val_video = encode_scenes(model, val_frames, np.stack([caption_tokens(model, s) for s in val]))
     video_before = validation_loss(model, val_video, model.cfg.noise)
@@ -334,7 +328,7 @@ def run_lora_stage(args) -> int:
     save_overlay_checkpoint(unmerged, DEFAULT_BASE, keys, paths["unmerged"])
     record = {
         "stage": "lora", "command": command_line(), "base": DEFAULT_BASE, "init": args.init,
-        "init_sha256": run_config["init_sha256"], "steps_done": done, "complete": done == cfg.steps,
+        "init_state_sha256": run_config["init_sha256"], "steps_done": done, "complete": done == cfg.steps,
         "train_scenes": summary(args.scenes, train),
         "val_scenes": {**summary(args.val, val), "from": args.val_from},
         "train_config": dataclasses.asdict(cfg), "lora": {"targets": "q, k, v, o of every block (peft list rule)",
