@@ -3,7 +3,8 @@ checkpoint (models.checkpoint) and a JSON training record beside it.
 
 --stage heads (default) is that imitation stage; --stage grpo refines the heads of --init with planner-only
 GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone; --stage eval
-validates --init on --val (e.g. a held-out slice via --val-from) and writes only the record (--out's .json). The heads
+validates --init on --val (e.g. a held-out slice via --val-from) and writes only the record (--out's .json);
+--stage lora adapts the backbone of --init with LoRA jointly with its heads (models/lora_train.py). The heads
 and grpo stages also train the ego-status MLP on the same scenes and report it in the same val table.
 
 torch is imported only inside run(), never at module level.
@@ -52,7 +53,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "video loss from --init (models/lora_train.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
                         help="heads: the base to train on (e.g. the video stage's world model; default "
-                             "random-init:tiny:0); grpo/eval: the imitation checkpoint; video: the autoencoder "
+                             "random-init:tiny:0); grpo/eval/lora: the imitation checkpoint; video: the autoencoder "
                              "stage's checkpoint")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
