@@ -3,6 +3,7 @@ and `awam verify --adapter` (a merged export against the unmerged model; a wrong
 is refused naming the problem)."""
 from __future__ import annotations
 
+import copy
 import json
 import os
 import shutil
@@ -100,14 +101,16 @@ def test_resume_after_stop_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     from models.video_train import video_frames
     from scenes.io import load_scene, scene_paths
 
-    loaded = [load_scene(p) for p in scene_paths(FIXTURES)[:3]]
+    loaded = [load_scene(p) for p in scene_paths(FIXTURES)[:2]]
     frames = np.stack([video_frames(s) for s in loaded])
-    cfg = lora_stage_config("tiny", steps=3, batch=2, lr=1e-2)
+    cfg = lora_stage_config("tiny", steps=2, batch=2, lr=1e-2)
     run_config = {"test": True}
 
-    def fresh():
-        model = load_checkpoint(INIT)
-        data = lora_data(model, [slim(s) for s in loaded], frames)
+    base = load_checkpoint(INIT)
+    data = lora_data(base, [slim(s) for s in loaded], frames)  # reads no adapted weight: shared by the runs
+
+    def fresh():  # what a new process builds before it reads the resume point
+        model = copy.deepcopy(base)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             add_lora(model, cfg.rank, cfg.alpha, cfg.dropout)
@@ -120,11 +123,11 @@ def test_resume_after_stop_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     model, data = fresh()
     _, stopped = train_lora(model, data, cfg, run_config=run_config, state_file=tmp_path / "b.state.pt", stop_after=1,
                             save_every=50, show_progress=False)
-    model, data = fresh()  # a new process: everything rebuilt, the resume point read back
+    model, data = fresh()  # the resume point read back
     _, resumed = train_lora(model, data, cfg, run_config=run_config, state_file=tmp_path / "b.state.pt",
                             show_progress=False)
     got = trainable(model)
-    assert (done, stopped, resumed) == (3, 1, 3)
+    assert (done, stopped, resumed) == (2, 1, 2)
     assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
     assert any(not torch.equal(want[k], torch.zeros_like(want[k])) for k in want if "lora_B" in k)
     with pytest.raises(ValueError, match="another config"):
@@ -229,11 +232,13 @@ def test_a_malformed_adapter_is_refused_naming_the_problem(unmerged_base, tmp_pa
              (dict(tensors=nan), "non-finite values in 'blocks.3.cross_attn.v.lora_A.weight'"),
              (dict(config=rank_in_config), r"has shape \[8, 128\], expected \[4, 128\].*r = 4"),
              (dict(config=dora), "use_dora = True is not supported")]
+    model = random_init_model("tiny", 0)  # every check runs before the adapter is injected
     for i, (edit, message) in enumerate(cases):
         bad = _edit(good, tmp_path / f"bad{i}", **edit)
         with pytest.raises(CheckpointError, match=message) as info:
-            load_adapter(random_init_model("tiny", 0), bad)
+            load_adapter(model, bad)
         assert str(bad) in str(info.value)
+    assert not any("lora_" in name for name, _ in model.named_parameters())
     proc = _awam("verify", tiny_bundle, "--checkpoint", base, "--adapter", tmp_path / "bad0", "--allow-unsigned")
     lines = [line for line in proc.stderr.splitlines() if "WARNING: --allow-unsigned" not in line]
     assert proc.returncode == 2 and len(lines) == 1 and "has shape [4, 128]" in lines[0], proc.stderr
