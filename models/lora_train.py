@@ -36,6 +36,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -266,6 +267,10 @@ def run_lora_stage(args) -> int:
     from scenes.io import SceneFileError
     from scenes.progress import progress
 
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # torchrun: the heads stage's DDP does not cover LoRA yet
+        print(f"awam train: --stage lora runs in one process (WORLD_SIZE is {os.environ['WORLD_SIZE']})",
+              file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
     paths = output_paths(args.out)
