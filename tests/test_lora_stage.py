@@ -44,6 +44,7 @@ def lora_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_lora_stage_writes_merged_checkpoint_adapter_unmerged_base_and_record(lora_run):
     stem = lora_run.with_suffix("")
     adapter_dir, unmerged_path = Path(f"{stem}.adapter"), Path(f"{stem}.unmerged.safetensors")
@@ -166,6 +167,7 @@ def unmerged_base(tmp_path_factory):
     return path, root / "good.adapter", root / "wrong.adapter"
 
 
+@pytest.mark.slow
 def test_verify_passes_the_merged_export_against_the_unmerged_model_and_fails_a_wrong_adapter(tiny_bundle,
                                                                                              unmerged_base):
     base, good, wrong = unmerged_base
