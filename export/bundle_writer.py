@@ -301,10 +301,9 @@ def write_manifest(root: Path, cfg, entries: dict, *, source: str, eta: float, o
 def video_block(cfg) -> dict:
     """The manifest's `video` block: the sampler the runtime runs with the video graphs."""
     from models.flow_matching import sampling_schedule
-    from models.imagine import DEFAULT_GUIDANCE
 
     timesteps, sigmas = sampling_schedule(cfg.noise)
-    return {"solver": "euler", "guidance": DEFAULT_GUIDANCE, "timesteps": [int(t) for t in timesteps],
+    return {"solver": "euler", "guidance": float(cfg.noise.guidance), "timesteps": [int(t) for t in timesteps],
             "sigmas": [float(v) for v in sigmas], "uncond_text_context": "zeros",
             "future_frames_s": [2.0, 4.0]}
 

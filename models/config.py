@@ -130,6 +130,13 @@ class HeadConfig:
     residual_range: tuple[float, float, float] = (60.0, 50.0, 3.6)
     """The residual box covers every expert of the 3,000 seed-0 training scenes (scenes/): residual x
     -38.1 ... 14.0 m (hard braking from 26 m/s reaches -38), y -20.6 ... 23.0 m, heading +-1.68 rad."""
+    ego_status_scale: tuple[float, ...] = (1.0,) * 8
+    history_scale: tuple[float, ...] = (1.0,) * 12
+    """Divisors of ego_status [8] and history [12] before their encoders (1: the raw metres, m/s and
+    radians, as ReCogDrive feeds them, and as every preset does today). EGO_MLP_INPUT_SCALE is the
+    ego-status MLP's choice; with it one B22 head scored 84.2 against 81.4 raw on the selection val scenes,
+    but the full six-head recipe at 3,000 steps scored lower than the raw default (models/default/README.md),
+    so the tiny preset keeps 1."""
 
     def __post_init__(self) -> None:
         if self.target not in HEAD_TARGETS:
@@ -138,6 +145,11 @@ class HeadConfig:
             raise ValueError(f"head.prediction must be one of {HEAD_PREDICTIONS}, got {self.prediction!r}")
         if min(self.norm_range) <= 0 or min(self.residual_range) <= 0 or self.pose_interval_s <= 0:
             raise ValueError("head.norm_range, head.residual_range and head.pose_interval_s must be positive")
+        for name, n in (("ego_status_scale", self.ego_status_dim),
+                        ("history_scale", self.history_frames * self.action_dim)):
+            value = getattr(self, name)
+            if len(value) != n or not min(value) > 0:
+                raise ValueError(f"head.{name} must hold {n} positive divisors, got {value}")
 
     @property
     def target_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -191,6 +203,10 @@ class NoiseConfig:
     index_base: int = 0
     timestep: float = 870.0
     sigma: float = 0.870948
+    guidance: float = 5.0
+    """Classifier-free guidance scale of the full video sampler (`awam imagine`, the bundle's video block):
+    Wan2.2 TI2V-5B's sample_guide_scale 5.0. The tiny preset uses 1.0 (the conditional velocity alone; both
+    passes still run): chosen on val scenes 0-15, where 1 / 2 / 3 / 5 gave 22.2 / 22.0 / 21.6 / 20.8 dB at 2 s."""
 
 
 @dataclass(frozen=True)
@@ -284,6 +300,10 @@ the scorer's input scaling). NAVSIM's box (x up to 65.2 m) clips 35 % of the see
 104 m at 26 m/s; a clipped expert scores 76.4 PDMS instead of 100 there."""
 
 
+EGO_MLP_INPUT_SCALE = (1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 3.0, 3.0) + (20.0, 5.0, 0.5) * 4
+"""Per-feature divisors of (command one-hot, velocity_mps, acceleration_mps2, 4 x (x_m, y_m, heading_rad))."""
+
+
 def tiny() -> AWAMConfig:
     """CPU-trainable preset: 30 blocks of width 128 on a 256x128 camera (96 video tokens)."""
     return AWAMConfig(
@@ -298,6 +318,7 @@ def tiny() -> AWAMConfig:
                         prediction="sample"),
         scorer=ScorerConfig(width=224, height=112, embed_dim=96, depth=4, num_heads=3, native_grid=16,
                             traj_hidden=64, head_hidden=64),
+        noise=NoiseConfig(guidance=1.0),
     )
 
 

@@ -21,7 +21,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-INPUT_SCALE = (1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 3.0, 3.0) + (20.0, 5.0, 0.5) * 4
+from models.config import EGO_MLP_INPUT_SCALE
+
+INPUT_SCALE = EGO_MLP_INPUT_SCALE
 """Divisors of the 20 inputs (command, velocity_mps, acceleration_mps2, then 4 x (x_m, y_m, heading_rad))."""
 TARGET_SCALE = (40.0, 5.0, 0.5)
 """Divisors of the predicted (x_m, y_m, heading_rad): the outputs are poses / TARGET_SCALE."""

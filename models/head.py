@@ -322,6 +322,8 @@ class TrajectoryHead(nn.Module):
         self.register_buffer("norm_range", torch.tensor(box_range, dtype=torch.float32), persistent=False)
         pose_times = torch.arange(1, cfg.horizon + 1, dtype=torch.float32) * cfg.pose_interval_s
         self.register_buffer("pose_times", pose_times, persistent=False)
+        self.register_buffer("ego_scale", torch.tensor(cfg.ego_status_scale, dtype=torch.float32), persistent=False)
+        self.register_buffer("history_scale", torch.tensor(cfg.history_scale, dtype=torch.float32), persistent=False)
         self.steps = ddim_steps(cfg)
         self.initialize_weights()
 
@@ -377,10 +379,15 @@ class TrajectoryHead(nn.Module):
             x = block(x, c, cos, sin, next(cross_kv) if block.cross else None)
         return self.action_decoder(self.model.final_layer(x, c))
 
+    def embed_state(self, ego_status: torch.Tensor, history: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ego embedding [B, E], history embedding [B, E]) of ego_status [B, 8] and history [B, 12], each
+        divided by its cfg scale first."""
+        return self.ego_status_encoder(ego_status / self.ego_scale), self.his_traj_encoder(history / self.history_scale)
+
     def dit_output(self, x_t: torch.Tensor, t: torch.Tensor, scene: SceneCache, ego_status: torch.Tensor,
                    history: torch.Tensor) -> torch.Tensor:
         """The raw DiT output [B, T, A] for normalised noisy actions x_t at int64 steps t [B]."""
-        return self._dit(x_t, t, scene, self.ego_status_encoder(ego_status), self.his_traj_encoder(history))
+        return self._dit(x_t, t, scene, *self.embed_state(ego_status, history))
 
     def denoise_step(self, x_t: torch.Tensor, t: torch.Tensor | int, scene: SceneCache,
                      ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
@@ -412,8 +419,7 @@ class TrajectoryHead(nn.Module):
         Traceable as one graph: the step loop is over the fixed config steps, no value-dependent branches.
         """
         scene = self.encode_scene(h)
-        ego_emb = self.ego_status_encoder(ego_status)
-        his_emb = self.his_traj_encoder(history)
+        ego_emb, his_emb = self.embed_state(ego_status, history)
         x = noise_init
         for i, step in enumerate(self.steps):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)

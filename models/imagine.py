@@ -16,7 +16,8 @@ import torch
 from models.flow_matching import cfg_combine, euler_step, sampling_schedule
 
 DEFAULT_GUIDANCE = 5.0
-"""Wan2.2 TI2V-5B's sample_guide_scale (reference §1)."""
+"""Wan2.2 TI2V-5B's sample_guide_scale (reference §1), NoiseConfig.guidance's default; a model's own scale is
+model.cfg.noise.guidance (guidance=None below)."""
 
 
 @torch.no_grad()
@@ -32,10 +33,12 @@ def sampler_step(model, z0: torch.Tensor, x: torch.Tensor, cond: torch.Tensor, u
 
 @torch.no_grad()
 def imagine_latents(model, z0: torch.Tensor, token_ids: torch.Tensor, noise: torch.Tensor,
-                    guidance: float = DEFAULT_GUIDANCE, steps: int | None = None) -> torch.Tensor:
+                    guidance: float | None = None, steps: int | None = None) -> torch.Tensor:
     """z0 [B, z, 1, h, w], token_ids int64 [B, n], start noise [B, z, F-1, h, w] -> future latents (same
-    shape) after the first `steps` (default all) steps of the schedule."""
+    shape) after the first `steps` (default all) steps of the schedule, at CFG scale `guidance` (default
+    model.cfg.noise.guidance)."""
     timesteps, sigmas = sampling_schedule(model.cfg.noise)
+    guidance = model.cfg.noise.guidance if guidance is None else float(guidance)
     cond = model.text_encoder(token_ids)
     uncond = torch.zeros_like(cond)
     x = noise
@@ -55,7 +58,7 @@ def decode_frames(model, latents: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def imagine_scenes(model, scenes, seed: int = 0, guidance: float = DEFAULT_GUIDANCE, chunk: int = 16) -> np.ndarray:
+def imagine_scenes(model, scenes, seed: int = 0, guidance: float | None = None, chunk: int = 16) -> np.ndarray:
     """uint8 imagined frames [N, F-1, H, W, 3] (t = 2 s, 4 s) for scenes (scenes.io.Scene), noise seed per
     scene = `seed` + its position, so a scene's frames do not depend on the chunking."""
     from models.autoencoder import to_model_input

@@ -21,7 +21,7 @@ def configure(parser) -> None:
     parser.add_argument("--out", required=True, metavar="PNG", help="strip to write")
     parser.add_argument("--seed", type=int, default=0, help="start-noise seed (default: 0)")
     parser.add_argument("--guidance", type=float, default=None,
-                        help="CFG scale (default: the bundle's, 5.0 for a checkpoint)")
+                        help="CFG scale (default: the bundle's, or the checkpoint config's noise.guidance)")
     parser.add_argument("--threads", type=int, default=1, help="intra-op threads (default: 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     from runtime.trust_cli import add_trust_arguments
@@ -54,13 +54,13 @@ def _imagine_checkpoint(args, scene):
 
     from models.autoencoder import to_model_input
     from models.checkpoint import load_checkpoint
-    from models.imagine import DEFAULT_GUIDANCE, decode_frames, imagine_latents
+    from models.imagine import decode_frames, imagine_latents
     from models.video_train import caption_tokens
     from runtime.noise import draw_plan_noise
 
     torch.set_num_threads(args.threads)
     model = load_checkpoint(args.source)
-    guidance = DEFAULT_GUIDANCE if args.guidance is None else float(args.guidance)
+    guidance = model.cfg.noise.guidance if args.guidance is None else float(args.guidance)
     start = time.perf_counter()
     z0 = model.image_encoder.encode(to_model_input(scene.camera[None]))
     tokens = torch.from_numpy(caption_tokens(model, scene)[None])

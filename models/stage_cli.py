@@ -49,10 +49,11 @@ def _slim(scene, keep_all_frames: bool):
 
     from models.video_train import video_frames
 
-    frames = np.concatenate([scene.camera[None], scene.future_camera]) if keep_all_frames else video_frames(scene)
+    video = video_frames(scene)
+    frames = np.concatenate([scene.camera[None], scene.future_camera]) if keep_all_frames else video
     return SimpleNamespace(scene_id=scene.scene_id, seed=int(scene.seed), split=scene.split,
                            base_seed=int(scene.meta.get("base_seed", -1)), camera=scene.camera,
-                           ego_history=scene.ego_history, frames=frames)
+                           ego_history=scene.ego_history, frames=frames, video=video)
 
 
 def load_slim(directory: str, limit: int | None, label: str, keep_all_frames: bool, skip: int = 0) -> list:
@@ -78,14 +79,14 @@ def imagine_metrics(model, val, seed: int = 0, guidance: float | None = None) ->
     import torch
 
     from models.autoencoder import to_model_input, to_uint8
-    from models.imagine import DEFAULT_GUIDANCE, imagine_scenes
+    from models.imagine import imagine_scenes
     from runtime.video import psnr
 
-    guidance = DEFAULT_GUIDANCE if guidance is None else float(guidance)
+    guidance = model.cfg.noise.guidance if guidance is None else float(guidance)
     imagined = imagine_scenes(model, val, seed=seed, guidance=guidance)
     out = {"scenes": len(val), "guidance": guidance, "noise_seed": seed}
     for k, t_s in enumerate(IMAGINE_FRAMES_S):
-        truth = np.stack([s.frames[k + 1] for s in val])
+        truth = np.stack([s.video[k + 1] for s in val])  # video_frames: current, 2 s, 4 s
         with torch.no_grad():
             ceiling = to_uint8(model.image_encoder.decode(model.image_encoder.encode(to_model_input(truth)))[:, :, 0])
         out[f"{t_s:g}s"] = {

@@ -102,7 +102,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="--decoder-only: Gaussian noise of std F on the normalised latents before decoding "
                              "(default: 0)")
     parser.add_argument("--guidance", type=float, default=None, metavar="G",
-                        help="video / decoder-only: CFG scale of the imagine metrics at the end (default: Wan's 5.0)")
+                        help="video / decoder-only: CFG scale of the imagine metrics at the end (default: the "
+                             "model's noise.guidance)")
     parser.add_argument("--imagine-val", type=int, default=50, metavar="N",
                         help="--stage video: val scenes imagined for the PSNR at the end (default: 50)")
 

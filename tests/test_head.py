@@ -249,3 +249,36 @@ def test_sample_exports_as_one_graph():
         exported = torch.export.export(_Sampler(head), _inputs(b=1))
         other = _inputs(b=1, seed=9)
         torch.testing.assert_close(exported.module()(*other), head.sample(*other))
+
+
+def test_ego_status_and_history_are_divided_by_their_scales_before_the_encoders():
+    """A head with input scales s computes what the same weights compute on raw inputs x / s (the tiny
+    preset scales like the ego-status MLP; ReCogDrive's default feeds raw values)."""
+    from models.config import EGO_MLP_INPUT_SCALE
+
+    raw_cfg = tiny().head
+    assert raw_cfg.ego_status_scale == HeadConfig().ego_status_scale == (1.0,) * 8  # every preset feeds raw values
+    scaled_cfg = dataclasses.replace(raw_cfg, ego_status_scale=EGO_MLP_INPUT_SCALE[:8],
+                                     history_scale=EGO_MLP_INPUT_SCALE[8:])
+    torch.manual_seed(0)
+    scaled = TrajectoryHead(tiny().backbone.dim, scaled_cfg).eval()
+    raw = TrajectoryHead(tiny().backbone.dim, raw_cfg).eval()
+    raw.load_state_dict(scaled.state_dict())
+    gen = torch.Generator().manual_seed(1)
+    h = torch.randn(2, 96, tiny().backbone.dim, generator=gen)
+    ego = torch.tensor([[0, 1, 0, 0, 25.0, 0.3, -1.0, 0.1], [1, 0, 0, 0, 12.0, -0.5, 0.5, 0.0]])
+    history = torch.randn(2, 12, generator=gen) * 10
+    noise, steps = torch.randn(2, 8, 3, generator=gen), torch.zeros(2, 5, 8, 3)
+    s_ego, s_his = torch.tensor(scaled_cfg.ego_status_scale), torch.tensor(scaled_cfg.history_scale)
+    with torch.no_grad():
+        a = scaled.sample(h, ego, history, noise, steps)
+        # the prior (constant velocity) reads the raw velocity, so compare on the DiT input embeddings
+        emb_a = scaled.embed_state(ego, history)
+        emb_b = raw.embed_state(ego / s_ego, history / s_his)
+    for x, y in zip(emb_a, emb_b):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-6)
+    assert torch.isfinite(a).all()
+    with pytest.raises(ValueError, match="ego_status_scale"):
+        dataclasses.replace(scaled_cfg, ego_status_scale=(1.0,) * 7)
+    with pytest.raises(ValueError, match="history_scale"):
+        dataclasses.replace(scaled_cfg, history_scale=(0.0,) * 12)

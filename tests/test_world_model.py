@@ -281,4 +281,23 @@ def test_decoder_only_stage_writes_the_init_model_with_a_new_decoder(tmp_path):
     assert changed and all(k.startswith("image_encoder.decoder.") for k in changed), sorted(changed)[:5]
     import json
     record = json.loads((tmp_path / "dec.json").read_text())[-1]
-    assert record["train_config"]["decoder_only"] and record["val_metrics"]["imagine"]["guidance"] == 1.0
+    imagine = record["val_metrics"]["imagine"]
+    assert record["train_config"]["decoder_only"] and imagine["guidance"] == 1.0
+    # the copy baseline is scored against the frames at 2 s and 4 s, not the next 0.5 s frames the
+    # autoencoder stage trains on
+    from models.video_train import video_frames
+    from runtime.video import psnr
+    from scenes.io import load_scene, scene_paths
+
+    scene = load_scene(scene_paths(FIXTURES)[2])
+    truth = video_frames(scene)
+    for k, key in enumerate(("2s", "4s")):
+        assert imagine[key]["copy_current_psnr_db"] == round(psnr(scene.camera, truth[k + 1]), 3)
+
+
+def test_the_video_block_carries_the_model_configs_guidance():
+    from export.bundle_writer import video_block
+    from models.config import tiny, wan22_ti2v_5b
+
+    assert video_block(wan22_ti2v_5b())["guidance"] == 5.0  # Wan2.2 TI2V-5B's sample_guide_scale
+    assert video_block(tiny())["guidance"] == tiny().noise.guidance == 1.0
