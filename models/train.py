@@ -21,6 +21,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -254,6 +255,12 @@ class ScorerPool:
         self.traj.append(np.asarray(traj, np.float32))
         self.target.append(np.asarray(target, np.float32))
 
+    def add_tensors(self, scene: torch.Tensor, traj: torch.Tensor, target: torch.Tensor) -> None:
+        """Rows as `tensors()` returns them (a restored pool)."""
+        self.scene.append(scene.numpy().astype(np.int64))
+        self.traj.append(traj.numpy().astype(np.float32))
+        self.target.append(target.numpy().astype(np.float32))
+
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return (torch.from_numpy(np.concatenate(self.scene)), torch.from_numpy(np.concatenate(self.traj)),
                 torch.from_numpy(np.concatenate(self.target)))
@@ -349,11 +356,37 @@ def grow_pool(model, feats, scenes, pool: ScorerPool, gen: torch.Generator, n_sc
         pool.add(i, trajs[j], comps)
 
 
+class TrainingPaused(Exception):
+    """`train` ended before tc.steps (stop_after or the stop file); its resume point is `state_file`."""
+
+    def __init__(self, step: int, state_file):
+        super().__init__(f"stopped after step {step}; resume point {state_file}")
+        self.step, self.state_file = step, state_file
+
+
+class _Optimizers:
+    """Both optimizers of `train` as one object with a state_dict (models.train_state.save_state)."""
+
+    def __init__(self, **optimizers):
+        self.optimizers = optimizers
+
+    def state_dict(self) -> dict:
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+
 def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
           on_step: Callable[[StepLog], None] | None = None, on_phase: Callable[[str], None] | None = None,
-          progress: Callable | None = None) -> list[StepLog]:
+          progress: Callable | None = None, *, state_file=None, resume_key: str = "", save_every: int = 200,
+          stop_after: int | None = None, stop_file=None) -> list[StepLog]:
     """Train the heads and the scorer's trajectory part in place (alternating updates); returns the log
     (one entry every 50 steps and the last). scenes[i] is the Scene of feats row i (for the evaluator).
+
+    Resumable: with `state_file` the resume point (models.train_state format, stage "heads": the trained
+    tensors, both optimizers, the generator, the scorer pool, the log) is written every `save_every` steps
+    and where the run stops; a run started with the same tc and `resume_key` (the caller's identity of the
+    features and scenes) continues from it, bit for bit on one thread; another config is refused
+    (TrainStateError). `stop_after` N (or the appearance of `stop_file`) ends the run after N steps with
+    TrainingPaused. The final scorer-only steps are redone from the last resume point.
 
     Under an initialised torch.distributed group (torchrun) every rank holds all features and draws the same
     global batch, scene indices and noise from the same generator; rank r trains on rows r, r + W, ...
@@ -393,20 +426,51 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         cos = 0.5 * (1 + math.cos(math.pi * step / max(1, tc.steps)))
         return tc.lr * warm * (tc.lr_final_fraction + (1 - tc.lr_final_fraction) * cos)
 
+    from models.train_state import load_state, save_state
+
+    trained = {f"heads.{k}": p for k, p in model.heads.named_parameters()}
+    trained.update({f"scorer.{k}": p for k, p in model.scorer.named_parameters() if not k.startswith("encoder.")})
+    optimizers = _Optimizers(actor=opt_actor, scorer=opt_scorer)
+    resume_config = {**dataclasses.asdict(tc), "resume_key": resume_key, "scenes": len(scenes)}
+    resume = load_state(Path(state_file), stage="heads", config=resume_config) if state_file else None
     pool = ScorerPool()
-    if on_phase:
-        on_phase("scoring perturbation candidates")
-    items = progress(range(len(scenes)), len(scenes), "candidates") if progress else range(len(scenes))
-    for i in items:
-        trajs = perturbations(scenes[i], rng)
-        pool.add(i, trajs, evaluate_components(scenes[i], trajs)[0])
+    start, log = 0, []
+    if resume is not None:
+        with torch.no_grad():
+            for name, p in trained.items():
+                p.copy_(resume["model"][name])
+        opt_actor.load_state_dict(resume["optimizer"]["actor"])
+        opt_scorer.load_state_dict(resume["optimizer"]["scorer"])
+        gen.set_state(resume["torch_rng"])
+        pool.add_tensors(*(resume["model"][f"pool.{k}"] for k in ("scene", "traj", "target")))
+        start, log = resume["step"], [StepLog(**e) for e in resume["log"]]
+        if on_phase:
+            on_phase(f"resumed at step {start} from {state_file}")
+    else:
+        if on_phase:
+            on_phase("scoring perturbation candidates")
+        items = progress(range(len(scenes)), len(scenes), "candidates") if progress else range(len(scenes))
+        for i in items:
+            trajs = perturbations(scenes[i], rng)
+            pool.add(i, trajs, evaluate_components(scenes[i], trajs)[0])
     pool_t = pool.tensors()
+
+    def save(step: int) -> None:
+        if state_file is None or rank != 0:
+            return
+        tensors = dict(trained)
+        tensors.update({f"pool.{k}": v for k, v in zip(("scene", "traj", "target"), pool_t)})
+        save_state(Path(state_file), stage="heads", config=resume_config, step=step, model_state=tensors,
+                   optimizer=optimizers, generator=gen, rng=rng, log=[dataclasses.asdict(e) for e in log])
     feature_std = feats.exit_hidden[:512].std(dim=(0, 2, 3)) if tc.feature_noise else None  # [E], first <= 512 scenes
     sample_at = {round(tc.steps * (k + 1) / tc.head_sample_points) for k in range(tc.head_sample_points)}
-    log: list[StepLog] = []
     n = len(feats)
-    steps = progress(range(tc.steps), tc.steps, "train") if progress else range(tc.steps)
+    end = tc.steps if stop_after is None else min(tc.steps, int(stop_after))
+    steps = progress(range(start, end), end - start, "train") if progress else range(start, end)
     for step in steps:
+        if stop_file is not None and Path(stop_file).exists():
+            end = step
+            break
         for group in opt_actor.param_groups:
             group["lr"] = lr_at(step)
         idx = torch.randint(0, n, (tc.batch,), generator=gen)
@@ -432,6 +496,13 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
             grow_pool(model, feats, scenes, pool, gen, min(tc.head_sample_scenes, n))
             pool_t = pool.tensors()
             model.train()
+        if (step + 1) % save_every == 0:
+            save(step + 1)
+    if start < end or resume is None:
+        save(end)
+    if end < tc.steps:
+        model.eval()
+        raise TrainingPaused(end, state_file)
     for _ in range(tc.final_scorer_steps):
         s_loss = scorer_step(pool_t)
     if tc.final_scorer_steps:

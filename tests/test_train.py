@@ -180,3 +180,36 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
                                capture_output=True, text=True, cwd=ROOT)
     assert bad_steps.returncode == 2 and "--steps must be >= 1" in bad_steps.stderr
     assert not (tmp_path / "m.safetensors").exists()
+
+
+def test_heads_training_resumed_from_its_state_gives_the_weights_of_an_uninterrupted_run(tmp_path):
+    """A killed heads stage continues where its last resume point left it (scorer pool, both optimizers,
+    the generator), bit for bit on one thread; a resume point of another config is refused."""
+    from models.train import TrainingPaused, train
+    from models.train_state import TrainStateError
+
+    torch.set_num_threads(1)
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:2]]
+    feats = scene_features(random_init_model("tiny", 0), scenes)
+    tc = TrainConfig(steps=6, batch=4, lr=2e-3, head_sample_points=2, head_sample_scenes=1, final_scorer_steps=2,
+                     feature_noise=1.0)
+    straight = random_init_model("tiny", 0)
+    log_a = train(straight, feats, scenes, tc)
+    state = tmp_path / "h.safetensors.state.pt"
+    with pytest.raises(TrainingPaused):  # stops after step 4: one pool growth (step 3) is in the resume point
+        train(random_init_model("tiny", 0), feats, scenes, tc, state_file=state, save_every=2, stop_after=4,
+              resume_key="k")
+    assert state.is_file()
+    resumed = random_init_model("tiny", 0)  # a new process: only the resume point carries the progress
+    phases = []
+    log_b = train(resumed, feats, scenes, tc, on_phase=phases.append, state_file=state, save_every=2, resume_key="k")
+    assert phases == [f"resumed at step 4 from {state}"]  # not a fresh run that happens to match
+    a, b = straight.state_dict(), resumed.state_dict()
+    init = random_init_model("tiny", 0).state_dict()
+    changed = [k for k in a if not torch.equal(a[k], init[k])]
+    assert any(k.startswith("heads.") for k in changed) and any(k.startswith("scorer.heads.") for k in changed)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert [e.step for e in log_a] == [e.step for e in log_b] and log_a[-1].scorer_loss == log_b[-1].scorer_loss
+    with pytest.raises(TrainStateError, match="another config"):
+        train(random_init_model("tiny", 0), feats, scenes, tc, state_file=state, resume_key="other scenes")
