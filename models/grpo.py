@@ -146,10 +146,19 @@ def actor_parameters(head: TrajectoryHead) -> list[torch.nn.Parameter]:
 
 
 def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], None] | None = None,
-               progress: Callable | None = None) -> list[dict]:
+               progress: Callable | None = None, *, state_file=None, resume_key: str = "", save_every: int = 20,
+               stop_after: int | None = None, stop_file=None, on_phase: Callable[[str], None] | None = None) -> list[dict]:
     """GRPO on every exit head in place (same scenes and budget per exit); feats / scenes as models.train.train.
-    Returns the log (one entry per 10 steps and the last)."""
-    from models.train import evaluate_components
+    Returns the log (one entry per 10 steps and the last).
+
+    Resumable as models.train.train (stage "grpo"): the resume point holds the action DiTs, the optimizer,
+    the generator and the log; the behaviour-cloning references are the heads `model` arrives with (the
+    --init checkpoint), so a resumed run must start from the same model (part of the caller's resume_key).
+    stop_after / stop_file end the run with models.train.TrainingPaused."""
+    from pathlib import Path
+
+    from models.train import TrainingPaused, evaluate_components
+    from models.train_state import load_state, save_state
 
     gen = torch.Generator().manual_seed(gc.seed)
     for p in model.parameters():
@@ -162,10 +171,33 @@ def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], No
             p.requires_grad_(True)
             params.append(p)
     opt = torch.optim.AdamW(params, lr=gc.lr, betas=gc.betas, weight_decay=gc.weight_decay)
-    log = []
+    trained = {f"heads.{e}.{k}": p for e, head in enumerate(model.heads) for k, p in head.named_parameters()
+               if not k.startswith("proj.")}
+    config = {**dataclasses.asdict(gc), "resume_key": resume_key, "scenes": len(scenes)}
+    resume = load_state(Path(state_file), stage="grpo", config=config) if state_file else None
+    start, log = 0, []
+    if resume is not None:
+        with torch.no_grad():
+            for name, p in trained.items():
+                p.copy_(resume["model"][name])
+        opt.load_state_dict(resume["optimizer"])
+        gen.set_state(resume["torch_rng"])
+        start, log = resume["step"], resume["log"]
+        if on_phase:
+            on_phase(f"resumed at step {start} from {state_file}")
+
+    def save(step: int) -> None:
+        if state_file is not None:
+            save_state(Path(state_file), stage="grpo", config=config, step=step, model_state=trained, optimizer=opt,
+                       generator=gen, rng=np.random.default_rng(0), log=log)
+
     n = len(feats)
-    steps = progress(range(gc.steps), gc.steps, "grpo") if progress else range(gc.steps)
+    end = gc.steps if stop_after is None else min(gc.steps, int(stop_after))
+    steps = progress(range(start, end), end - start, "grpo") if progress else range(start, end)
     for step in steps:
+        if stop_file is not None and Path(stop_file).exists():
+            end = step
+            break
         for group in opt.param_groups:
             group["lr"] = gc.lr * 0.5 * (1 + math.cos(math.pi * step / gc.steps))
         idx = torch.randint(0, n, (gc.scenes_per_step,), generator=gen)
@@ -189,7 +221,13 @@ def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], No
             log.append(entry)
             if on_log:
                 on_log(entry)
+        if (step + 1) % save_every == 0:
+            save(step + 1)
+    if start < end or resume is None:
+        save(end)
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    if end < gc.steps:
+        raise TrainingPaused(end, state_file)
     return log

@@ -88,10 +88,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
     parser.add_argument("--save-every", type=int, default=50, metavar="N",
-                        help="heads / autoencoder / video / lora: write the resume point <out>.state.pt every N "
+                        help="heads / grpo / autoencoder / video / lora: write the resume point <out>.state.pt every N "
                              "steps (default: 50)")
     parser.add_argument("--stop-after", type=int, default=None, metavar="N",
-                        help="heads / autoencoder / video / lora: stop after N total steps (resume later with the "
+                        help="heads / grpo / autoencoder / video / lora: stop after N total steps (resume later with the "
                              "same command)")
     parser.add_argument("--video-weight", type=float, default=None, metavar="W",
                         help="--stage lora: weight of the video TI2V loss (default: LoraStageConfig.video_weight, 0.1)")
@@ -229,42 +229,41 @@ def run(args) -> int:
         return 0
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
-    if args.stage == "grpo":
-        from models.grpo import GRPOConfig, train_grpo
-        before = validate(model, val_feats, val_scenes, baselines)
-        print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
-        tc = GRPOConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
-                        **({"steps": args.steps} if args.steps else {}))
-        glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress)
-        log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
-    else:
-        before = None
-        tc = TrainConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
-                         **({"batch": args.batch} if args.batch else {}),
-                         **({"steps": args.steps} if args.steps else {}),
-                         **({"feature_noise": args.feature_noise} if args.feature_noise is not None else {}),
-                         head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
-                         final_scorer_steps=args.final_scorer_steps)
-        from models.checkpoint import state_dict_sha256
-        from models.stage_cli import stop_file_path
-        from models.train import TrainingPaused
-        from models.train_state import TrainStateError, state_path
+    from models.checkpoint import state_dict_sha256
+    from models.stage_cli import stop_file_path
+    from models.train import TrainingPaused
+    from models.train_state import TrainStateError, state_path
 
-        start_state = model.state_dict()
-        ids = hashlib.sha256("\n".join(s.scene_id for s in train_scenes).encode()).hexdigest()
-        resume_key = f"{feature_base}|start {state_dict_sha256(start_state, set(start_state))}|scenes {ids}"
-        try:
-            log = train(model, train_feats, train_scenes, tc, progress=progress, on_phase=lambda m: print(m, flush=True),
-                        state_file=state_path(args.out),
-                        resume_key=resume_key, save_every=args.save_every, stop_after=args.stop_after,
-                        stop_file=stop_file_path(args.out))
-        except TrainStateError as exc:
-            print(f"awam train: {exc}", file=sys.stderr)
-            return 2
-        except TrainingPaused as paused:
-            print(f"{paused}: run the same command again (without --stop-after, or with a larger one; remove "
-                  f"{stop_file_path(args.out)} if present) to continue; no checkpoint written yet")
-            return 0
+    start_state = model.state_dict()  # a resume point belongs to these starting weights, features and scenes
+    ids = hashlib.sha256("\n".join(s.scene_id for s in train_scenes).encode()).hexdigest()
+    resume = {"state_file": state_path(args.out), "save_every": args.save_every, "stop_after": args.stop_after,
+              "stop_file": stop_file_path(args.out), "on_phase": lambda m: print(m, flush=True),
+              "resume_key": f"{feature_base}|start {state_dict_sha256(start_state, set(start_state))}|scenes {ids}"}
+    try:
+        if args.stage == "grpo":
+            from models.grpo import GRPOConfig, train_grpo
+            before = validate(model, val_feats, val_scenes, baselines)
+            print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
+            tc = GRPOConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                            **({"steps": args.steps} if args.steps else {}))
+            glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress, **resume)
+            log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
+        else:
+            before = None
+            tc = TrainConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                             **({"batch": args.batch} if args.batch else {}),
+                             **({"steps": args.steps} if args.steps else {}),
+                             **({"feature_noise": args.feature_noise} if args.feature_noise is not None else {}),
+                             head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
+                             final_scorer_steps=args.final_scorer_steps)
+            log = train(model, train_feats, train_scenes, tc, progress=progress, **resume)
+    except TrainStateError as exc:
+        print(f"awam train: {exc}", file=sys.stderr)
+        return 2
+    except TrainingPaused as paused:
+        print(f"{paused}: run the same command again (without --stop-after, or with a larger one; remove "
+              f"{stop_file_path(args.out)} if present) to continue; no checkpoint written yet")
+        return 0
     if n_ranks > 1:
         import torch.distributed as dist
         rank = dist.get_rank()

@@ -60,3 +60,30 @@ def test_a_grpo_step_updates_only_the_action_dits():
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith("heads.") and ".proj." not in k for k in changed)
     assert not any(p.requires_grad for p in model.parameters())
+
+
+def test_grpo_resumed_from_its_state_gives_the_weights_of_an_uninterrupted_run(tmp_path):
+    """The behaviour-cloning references are the heads the run starts from, so a resumed run that starts
+    from the same checkpoint continues bit for bit (one thread); another resume key is refused."""
+    from models.train import TrainingPaused
+    from models.train_state import TrainStateError
+
+    torch.set_num_threads(1)
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:2]]
+    feats = scene_features(random_init_model("tiny", 0), scenes)
+    gc = GRPOConfig(steps=3, scenes_per_step=1, lr=1e-3)
+    straight = random_init_model("tiny", 0)
+    train_grpo(straight, feats, scenes, gc)
+    state = tmp_path / "rl.safetensors.state.pt"
+    with pytest.raises(TrainingPaused):
+        train_grpo(random_init_model("tiny", 0), feats, scenes, gc, state_file=state, stop_after=2, resume_key="k")
+    phases = []
+    resumed = random_init_model("tiny", 0)
+    train_grpo(resumed, feats, scenes, gc, state_file=state, resume_key="k", on_phase=phases.append)
+    assert phases == [f"resumed at step 2 from {state}"]
+    a, b, init = straight.state_dict(), resumed.state_dict(), random_init_model("tiny", 0).state_dict()
+    assert any(not torch.equal(a[k], init[k]) for k in a)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    with pytest.raises(TrainStateError, match="another config"):
+        train_grpo(random_init_model("tiny", 0), feats, scenes, gc, state_file=state, resume_key="other")
