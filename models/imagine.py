@@ -15,10 +15,6 @@ import torch
 
 from models.flow_matching import cfg_combine, euler_step, sampling_schedule
 
-DEFAULT_GUIDANCE = 5.0
-"""Wan2.2 TI2V-5B's sample_guide_scale (reference §1), NoiseConfig.guidance's default; a model's own scale is
-model.cfg.noise.guidance (guidance=None below)."""
-
 
 @torch.no_grad()
 def sampler_step(model, z0: torch.Tensor, x: torch.Tensor, cond: torch.Tensor, uncond: torch.Tensor,

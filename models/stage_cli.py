@@ -22,7 +22,6 @@ STAGE_DEFAULTS = {
     "video": {"steps": 2000, "batch": 32, "lr": 5e-4},
 }
 DECODER_ONLY_DEFAULTS = {"steps": 2000, "lr": 5e-4}
-IMAGINE_FRAMES_S = (2.0, 4.0)
 
 
 def overlap_message(train, val) -> str | None:
@@ -47,13 +46,16 @@ def _slim(scene, keep_all_frames: bool):
     """The parts of a scene the stages read (the full scene holds the road network and agents)."""
     import numpy as np
 
-    from models.video_train import video_frames
+    from models.video_train import FUTURE_FRAME_INDEX, video_frames
 
-    video = video_frames(scene)
-    frames = np.concatenate([scene.camera[None], scene.future_camera]) if keep_all_frames else video
+    if keep_all_frames:  # every frame (t = 0, 0.5, ... 4 s); the 2 s and 4 s ones sit at 1 + FUTURE_FRAME_INDEX
+        frames, future_index = np.concatenate([scene.camera[None], scene.future_camera]), tuple(
+            1 + i for i in FUTURE_FRAME_INDEX)
+    else:  # video_frames: t = 0, 2 s, 4 s
+        frames, future_index = video_frames(scene), (1, 2)
     return SimpleNamespace(scene_id=scene.scene_id, seed=int(scene.seed), split=scene.split,
                            base_seed=int(scene.meta.get("base_seed", -1)), camera=scene.camera,
-                           ego_history=scene.ego_history, frames=frames, video=video)
+                           ego_history=scene.ego_history, frames=frames, future_index=future_index)
 
 
 def load_slim(directory: str, limit: int | None, label: str, keep_all_frames: bool, skip: int = 0) -> list:
@@ -80,13 +82,13 @@ def imagine_metrics(model, val, seed: int = 0, guidance: float | None = None) ->
 
     from models.autoencoder import to_model_input, to_uint8
     from models.imagine import imagine_scenes
-    from runtime.video import psnr
+    from runtime.video import FUTURE_FRAME_TIMES_S, psnr
 
     guidance = model.cfg.noise.guidance if guidance is None else float(guidance)
     imagined = imagine_scenes(model, val, seed=seed, guidance=guidance)
     out = {"scenes": len(val), "guidance": guidance, "noise_seed": seed}
-    for k, t_s in enumerate(IMAGINE_FRAMES_S):
-        truth = np.stack([s.video[k + 1] for s in val])  # video_frames: current, 2 s, 4 s
+    for k, t_s in enumerate(FUTURE_FRAME_TIMES_S):
+        truth = np.stack([s.frames[s.future_index[k]] for s in val])
         with torch.no_grad():
             ceiling = to_uint8(model.image_encoder.decode(model.image_encoder.encode(to_model_input(truth)))[:, :, 0])
         out[f"{t_s:g}s"] = {
@@ -115,15 +117,11 @@ def run_stage(args) -> int:
             if not (args.decoder_only and args.init):
                 raise ValueError("--stage autoencoder trains from the seeded base; --init CKPT goes with "
                                  "--decoder-only (fine-tune the decoder of CKPT), and --decoder-only needs --init")
-            model = load_checkpoint(args.init)
-            if "image_encoder.latent_std" not in _overlay_keys(args.init):
-                raise ValueError(f"--init {args.init}: holds no trained image encoder (image_encoder.latent_std)")
+            model = _load_trained_encoder(args.init)
         elif video:
             if not args.init:
                 raise ValueError("--stage video needs --init CKPT (the autoencoder stage's checkpoint)")
-            model = load_checkpoint(args.init)
-            if "image_encoder.latent_std" not in _overlay_keys(args.init):
-                raise ValueError(f"--init {args.init}: holds no trained image encoder (image_encoder.latent_std)")
+            model = _load_trained_encoder(args.init)
         else:
             model = random_init_model(*parse_random_init(base))
         train = load_slim(args.scenes, args.max_scenes, "train", keep_all_frames=not video)
@@ -180,6 +178,15 @@ def stop_file_path(out) -> Path:
 def _overlay_keys(path) -> set:
     from models.checkpoint import read_header
     return set(read_header(path)[1])
+
+
+def _load_trained_encoder(path):
+    """The checkpoint at `path`, refused (ValueError) unless it carries a trained image encoder."""
+    from models.checkpoint import load_checkpoint
+
+    if "image_encoder.latent_std" not in _overlay_keys(path):
+        raise ValueError(f"--init {path}: holds no trained image encoder (image_encoder.latent_std)")
+    return load_checkpoint(path)
 
 
 def _overlay_base(path) -> str:

@@ -28,9 +28,9 @@ import torch.nn.functional as F
 from models.autoencoder import lr_at, to_model_input
 from models.flow_matching import draw_training_sigmas, noised
 
+from runtime.video import FUTURE_FRAME_INDEX  # future_camera rows of latent frames 1 and 2 (t = 2 s, 4 s)
+
 TRAINABLE_PREFIXES = ("backbone.", "text_encoder.")
-FUTURE_FRAME_INDEX = (3, 7)
-"""future_camera rows of latent frames 1 and 2: t = 2.0 s and 4.0 s (rows are t = 0.5 ... 4.0 s)."""
 
 
 @dataclass(frozen=True)
