@@ -158,7 +158,7 @@ def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], No
     from pathlib import Path
 
     from models.train import TrainingPaused, evaluate_components
-    from models.train_state import load_state, save_state
+    from models.train_state import load_state, restore, save_state
 
     gen = torch.Generator().manual_seed(gc.seed)
     for p in model.parameters():
@@ -177,19 +177,14 @@ def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], No
     resume = load_state(Path(state_file), stage="grpo", config=config) if state_file else None
     start, log = 0, []
     if resume is not None:
-        with torch.no_grad():
-            for name, p in trained.items():
-                p.copy_(resume["model"][name])
-        opt.load_state_dict(resume["optimizer"])
-        gen.set_state(resume["torch_rng"])
-        start, log = resume["step"], resume["log"]
+        start, log = restore(resume, state_file, trained, opt, gen)
         if on_phase:
             on_phase(f"resumed at step {start} from {state_file}")
 
     def save(step: int) -> None:
         if state_file is not None:
             save_state(Path(state_file), stage="grpo", config=config, step=step, model_state=trained, optimizer=opt,
-                       generator=gen, rng=np.random.default_rng(0), log=log)
+                       generator=gen, rng=None, log=log)
 
     n = len(feats)
     end = gc.steps if stop_after is None else min(gc.steps, int(stop_after))

@@ -364,16 +364,6 @@ class TrainingPaused(Exception):
         self.step, self.state_file = step, state_file
 
 
-class _Optimizers:
-    """Both optimizers of `train` as one object with a state_dict (models.train_state.save_state)."""
-
-    def __init__(self, **optimizers):
-        self.optimizers = optimizers
-
-    def state_dict(self) -> dict:
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
-
-
 def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
           on_step: Callable[[StepLog], None] | None = None, on_phase: Callable[[str], None] | None = None,
           progress: Callable | None = None, *, state_file=None, resume_key: str = "", save_every: int = 200,
@@ -426,24 +416,19 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         cos = 0.5 * (1 + math.cos(math.pi * step / max(1, tc.steps)))
         return tc.lr * warm * (tc.lr_final_fraction + (1 - tc.lr_final_fraction) * cos)
 
-    from models.train_state import load_state, save_state
+    from models.train_state import OptimizerGroup, load_state, restore, save_state
 
     trained = {f"heads.{k}": p for k, p in model.heads.named_parameters()}
     trained.update({f"scorer.{k}": p for k, p in model.scorer.named_parameters() if not k.startswith("encoder.")})
-    optimizers = _Optimizers(actor=opt_actor, scorer=opt_scorer)
+    optimizers = OptimizerGroup(actor=opt_actor, scorer=opt_scorer)
     resume_config = {**dataclasses.asdict(tc), "resume_key": resume_key, "scenes": len(scenes)}
     resume = load_state(Path(state_file), stage="heads", config=resume_config) if state_file else None
     pool = ScorerPool()
     start, log = 0, []
     if resume is not None:
-        with torch.no_grad():
-            for name, p in trained.items():
-                p.copy_(resume["model"][name])
-        opt_actor.load_state_dict(resume["optimizer"]["actor"])
-        opt_scorer.load_state_dict(resume["optimizer"]["scorer"])
-        gen.set_state(resume["torch_rng"])
+        start, entries = restore(resume, state_file, trained, optimizers, gen)
         pool.add_tensors(*(resume["model"][f"pool.{k}"] for k in ("scene", "traj", "target")))
-        start, log = resume["step"], [StepLog(**e) for e in resume["log"]]
+        log = [StepLog(**e) for e in entries]
         if on_phase:
             on_phase(f"resumed at step {start} from {state_file}")
     else:
@@ -461,7 +446,7 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         tensors = dict(trained)
         tensors.update({f"pool.{k}": v for k, v in zip(("scene", "traj", "target"), pool_t)})
         save_state(Path(state_file), stage="heads", config=resume_config, step=step, model_state=tensors,
-                   optimizer=optimizers, generator=gen, rng=rng, log=[dataclasses.asdict(e) for e in log])
+                   optimizer=optimizers, generator=gen, rng=None, log=[dataclasses.asdict(e) for e in log])
     feature_std = feats.exit_hidden[:512].std(dim=(0, 2, 3)) if tc.feature_noise else None  # [E], first <= 512 scenes
     sample_at = {round(tc.steps * (k + 1) / tc.head_sample_points) for k in range(tc.head_sample_points)}
     n = len(feats)

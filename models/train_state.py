@@ -33,16 +33,45 @@ def state_path(checkpoint: str | os.PathLike) -> Path:
 
 
 def save_state(path: Path, *, stage: str, config: dict, step: int, model_state: dict, optimizer,
-               generator: torch.Generator, rng: np.random.Generator, log: list) -> None:
-    """Write the resume point atomically (a kill during the write leaves the previous one)."""
+               generator: torch.Generator, rng: np.random.Generator | None, log: list) -> None:
+    """Write the resume point atomically (a kill during the write leaves the previous one). rng None: the
+    stage draws nothing with numpy after its start (its `numpy_rng` is stored as null)."""
     payload = {"format": STATE_FORMAT, "version": STATE_VERSION, "stage": stage, "config": json.dumps(config),
                "step": int(step), "model": {k: v.detach().cpu().clone() for k, v in model_state.items()},
                "optimizer": optimizer.state_dict(), "torch_rng": generator.get_state(),
-               "numpy_rng": json.dumps(rng.bit_generator.state), "log": json.dumps(log)}
+               "numpy_rng": json.dumps(rng.bit_generator.state if rng is not None else None), "log": json.dumps(log)}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
     torch.save(payload, tmp)
     os.replace(tmp, path)
+
+
+class OptimizerGroup:
+    """Several optimizers saved and restored as one (a resume point holds one optimizer state)."""
+
+    def __init__(self, **optimizers):
+        self.optimizers = optimizers
+
+    def state_dict(self) -> dict:
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+
+def restore(resume: dict, state_file, params: dict, optimizer, generator: torch.Generator) -> tuple[int, list]:
+    """Put a `load_state` result back: the tensors `params` ({name: Parameter}), the optimizer state and the
+    generator state. Returns (steps done, log). A resume point lacking one of params is refused."""
+    missing = sorted(set(params) - set(resume["model"]))
+    if missing:
+        raise TrainStateError(f"{state_file}: resume point lacks {len(missing)} tensor(s), e.g. {missing[0]}")
+    with torch.no_grad():
+        for name, p in params.items():
+            p.copy_(resume["model"][name])
+    optimizer.load_state_dict(resume["optimizer"])
+    generator.set_state(resume["torch_rng"])
+    return resume["step"], resume["log"]
 
 
 def load_state(path: Path, *, stage: str, config: dict) -> dict | None:
@@ -121,16 +150,8 @@ def run_loop(*, stage: str, config: dict, steps: int, params: dict, optimizer, l
     start, log = 0, []
     resume = load_state(state_file, stage=stage, config=config) if state_file is not None else None
     if resume is not None:
-        missing = sorted(set(params) - set(resume["model"]))
-        if missing:
-            raise TrainStateError(f"{state_file}: resume point lacks {len(missing)} tensor(s), e.g. {missing[0]}")
-        with torch.no_grad():
-            for name, p in params.items():
-                p.copy_(resume["model"][name])
-        optimizer.load_state_dict(resume["optimizer"])
-        generator.set_state(resume["torch_rng"])
+        start, log = restore(resume, state_file, params, optimizer, generator)
         rng.bit_generator.state = resume["numpy_rng"]
-        start, log = resume["step"], resume["log"]
     end = steps if stop_after is None else min(steps, int(stop_after))
 
     def save(step: int) -> None:
