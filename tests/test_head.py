@@ -278,6 +278,7 @@ def test_ego_status_and_history_are_divided_by_their_scales_before_the_encoders(
     for x, y in zip(emb_a, emb_b):
         torch.testing.assert_close(x, y, rtol=0, atol=1e-6)
     assert torch.isfinite(a).all()
+    assert not torch.allclose(a, raw.sample(h, ego, history, noise, steps))  # the scales reach the sampler
     with pytest.raises(ValueError, match="ego_status_scale"):
         dataclasses.replace(scaled_cfg, ego_status_scale=(1.0,) * 7)
     with pytest.raises(ValueError, match="history_scale"):
