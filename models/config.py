@@ -130,6 +130,13 @@ class HeadConfig:
     residual_range: tuple[float, float, float] = (60.0, 50.0, 3.6)
     """The residual box covers every expert of the 3,000 seed-0 training scenes (scenes/): residual x
     -38.1 ... 14.0 m (hard braking from 26 m/s reaches -38), y -20.6 ... 23.0 m, heading +-1.68 rad."""
+    plan_fit: str = "none"
+    """What the sampler does with the denoised plan. "none": returns it (ReCogDrive). "kinematic-cubic": returns
+    its least-squares fit by x(t), y(t) = v t + c2 t^2 + c3 t^3 with (vx, vy) = ego_status[4:6] the current
+    velocity, and heading(t) = d1 t + d2 t^2 + d3 t^3, at t_k = k * pose_interval_s: a plan that leaves at
+    the current speed with a linear acceleration profile, which the tracker can follow within NAVSIM's
+    comfort bounds. A fixed linear map of the plan (two T x T matrices and the velocity term), so it is part
+    of the head graph; the expert's own fit scores 93.4 against 94.1 PDMS on val scenes 0-149."""
     ego_status_scale: tuple[float, ...] = (1.0,) * 8
     history_scale: tuple[float, ...] = (1.0,) * 12
     """Divisors of ego_status [8] and history [12] before their encoders (1: the raw metres, m/s and
@@ -141,6 +148,8 @@ class HeadConfig:
     def __post_init__(self) -> None:
         if self.target not in HEAD_TARGETS:
             raise ValueError(f"head.target must be one of {HEAD_TARGETS}, got {self.target!r}")
+        if self.plan_fit not in PLAN_FITS:
+            raise ValueError(f"head.plan_fit must be one of {PLAN_FITS}, got {self.plan_fit!r}")
         if self.prediction not in HEAD_PREDICTIONS:
             raise ValueError(f"head.prediction must be one of {HEAD_PREDICTIONS}, got {self.prediction!r}")
         if min(self.norm_range) <= 0 or min(self.residual_range) <= 0 or self.pose_interval_s <= 0:
@@ -161,6 +170,7 @@ class HeadConfig:
 
 HEAD_TARGETS = ("absolute", "cv-residual")
 HEAD_PREDICTIONS = ("eps", "sample")
+PLAN_FITS = ("none", "kinematic-cubic")
 
 
 @dataclass(frozen=True)
@@ -315,7 +325,7 @@ def tiny() -> AWAMConfig:
         text=TextConfig(kind="tiny-transformer", n_tokens=16, width=64, num_layers=2, num_heads=4),
         head=HeadConfig(width=64, num_layers=4, num_heads=4, mlp_hidden=128, dit_output_dim=64,
                         norm_min=SIM_NORM_MIN, norm_range=SIM_NORM_RANGE, target="cv-residual",
-                        prediction="sample"),
+                        prediction="sample", plan_fit="kinematic-cubic"),
         scorer=ScorerConfig(width=224, height=112, embed_dim=96, depth=4, num_heads=3, native_grid=16,
                             traj_hidden=64, head_hidden=64),
         noise=NoiseConfig(guidance=1.0),

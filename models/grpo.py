@@ -116,8 +116,9 @@ def step_weights(k: int, gamma: float) -> torch.Tensor:
 
 
 def to_trajectory(head: TrajectoryHead, chain: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
-    """Metres/radians [B, T, A] of the chains' last states (ego_status [B, 8] gives the head's prior)."""
-    return head.denormalize(chain[:, -1].clamp(-1.0, 1.0), ego_status)
+    """Metres/radians [B, T, A] of the chains' last states, as `TrajectoryHead.sample` returns them (ego_status
+    [B, 8] gives the head's prior and plan fit)."""
+    return head.plan(chain[:, -1], ego_status)
 
 
 def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history, score: Callable,

@@ -33,6 +33,12 @@ RMS_EPS = 1e-6
 ROPE_THETA = 10000.0
 
 
+def least_squares_fit(times: np.ndarray, powers: tuple[int, ...]) -> np.ndarray:
+    """[T, T] float64 projection onto span{t^p : p in powers} at times [T]: y_fit = P @ y (P @ P == P)."""
+    basis = np.stack([times ** p for p in powers], axis=1)
+    return basis @ np.linalg.pinv(basis)
+
+
 # --------------------------------------------------------------------------------------------------------
 # Diffusion schedule
 # --------------------------------------------------------------------------------------------------------
@@ -322,6 +328,11 @@ class TrajectoryHead(nn.Module):
         self.register_buffer("norm_range", torch.tensor(box_range, dtype=torch.float32), persistent=False)
         pose_times = torch.arange(1, cfg.horizon + 1, dtype=torch.float32) * cfg.pose_interval_s
         self.register_buffer("pose_times", pose_times, persistent=False)
+        times = np.arange(1, cfg.horizon + 1, dtype=np.float64) * cfg.pose_interval_s
+        self.register_buffer("fit_position", torch.tensor(least_squares_fit(times, (2, 3)), dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("fit_heading", torch.tensor(least_squares_fit(times, (1, 2, 3)), dtype=torch.float32),
+                             persistent=False)
         self.register_buffer("ego_scale", torch.tensor(cfg.ego_status_scale, dtype=torch.float32), persistent=False)
         self.register_buffer("history_scale", torch.tensor(cfg.history_scale, dtype=torch.float32), persistent=False)
         self.steps = ddim_steps(cfg)
@@ -357,6 +368,21 @@ class TrajectoryHead(nn.Module):
 
     def denormalize(self, x: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
         return (x + 1) / 2 * self.norm_range + self.norm_min + self.prior(ego_status)
+
+    def fit_plan(self, traj: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        """cfg.plan_fit of a plan [B, T, 3] in metres/radians: itself ("none"), or for "kinematic-cubic" the
+        least-squares fit of (x, y) - v t by {t^2, t^3} plus v t, v = ego_status[:, 4:6], and of the heading
+        by {t, t^2, t^3}."""
+        if self.cfg.plan_fit == "none":
+            return traj
+        cv = ego_status[:, None, 4:6] * self.pose_times[None, :, None]
+        xy = cv + torch.matmul(self.fit_position, traj[..., :2] - cv)
+        return torch.cat([xy, torch.matmul(self.fit_heading, traj[..., 2:])], dim=-1)
+
+    def plan(self, x: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+        """The plan [B, T, 3] (metres/radians) of a final denoised state x [B, T, 3]: clamped to the box,
+        denormalised, then fitted (cfg.plan_fit)."""
+        return self.fit_plan(self.denormalize(x.clamp(-1.0, 1.0), ego_status), ego_status)
 
     # --- conditioning ------------------------------------------------------------------------------
     def encode_scene(self, h: torch.Tensor) -> SceneCache:
@@ -425,7 +451,7 @@ class TrajectoryHead(nn.Module):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
             eps = self.as_eps(x, self._dit(x, t, scene, ego_emb, his_emb), t)
             x = ddim_update(x, eps, step, noise_steps[:, i], self.cfg.noise_clip)
-        return self.denormalize(x.clamp(-1.0, 1.0), ego_status)
+        return self.plan(x, ego_status)
 
     def training_loss(self, h: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
                       target: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:

@@ -10,13 +10,13 @@ import torch
 
 from models.config import HeadConfig, tiny, wan22_ti2v_5b
 from models.head import (DDIMStep, TrajectoryHead, cos_first_embedding, cosine_alphas_cumprod, ddim_steps,
-                         ddim_update, sin_first_embedding)
+                         ddim_update, least_squares_fit, sin_first_embedding)
 
 
 def _head(eta: float = 0.0, seed: int = 0, randomize_adaln: bool = True) -> TrajectoryHead:
     # ReCogDrive's recipe (absolute poses, NAVSIM box, eps), which the hand computations below spell out;
     # the tiny preset's own target ("cv-residual") and prediction ("sample") have tests of their own
-    cfg = dataclasses.replace(tiny().head, ddim_eta=eta, target="absolute", prediction="eps",
+    cfg = dataclasses.replace(tiny().head, ddim_eta=eta, target="absolute", prediction="eps", plan_fit="none",
                               norm_min=HeadConfig.norm_min, norm_range=HeadConfig.norm_range)
     torch.manual_seed(seed)
     head = TrajectoryHead(tiny().backbone.dim, cfg).eval()
@@ -283,3 +283,38 @@ def test_ego_status_and_history_are_divided_by_their_scales_before_the_encoders(
         dataclasses.replace(scaled_cfg, ego_status_scale=(1.0,) * 7)
     with pytest.raises(ValueError, match="history_scale"):
         dataclasses.replace(scaled_cfg, history_scale=(0.0,) * 12)
+
+
+def test_kinematic_cubic_plan_fit_keeps_kinematic_plans_and_removes_jitter():
+    """plan_fit "kinematic-cubic": a plan x, y = v t + c2 t^2 + c3 t^3, heading = d1 t + d2 t^2 + d3 t^3 (v the
+    current velocity of ego_status) comes back unchanged; pose jitter is projected out (the residual is
+    orthogonal to the basis); the sampler returns the fit of what plan_fit "none" returns; the tiny preset
+    fits, the real preset returns the DiT's plan as ReCogDrive does."""
+    assert tiny().head.plan_fit == "kinematic-cubic" and wan22_ti2v_5b().head.plan_fit == "none"
+    head = TrajectoryHead(tiny().backbone.dim, tiny().head).eval()
+    ego = torch.zeros(2, 8)
+    ego[:, 4:6] = torch.tensor([[22.0, 0.4], [5.0, -1.0]])
+    t = torch.arange(1, 9, dtype=torch.float64) * 0.5
+    coef = torch.tensor([[[0.3, -0.05], [0.1, 0.02]], [[-1.0, 0.1], [0.0, -0.03]]], dtype=torch.float64)  # [B, axis, (c2, c3)]
+    xy = ego[:, None, 4:6].double() * t[None, :, None] + coef[:, None, :, 0] * t[None, :, None] ** 2 \
+        + coef[:, None, :, 1] * t[None, :, None] ** 3
+    heading = (0.02 * t - 0.004 * t ** 2 + 0.0003 * t ** 3)[None, :, None].expand(2, 8, 1)
+    kinematic = torch.cat([xy, heading], dim=-1).float()
+    torch.testing.assert_close(head.fit_plan(kinematic, ego), kinematic, atol=2e-5, rtol=1e-5)
+
+    jitter = torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(3)) * torch.tensor([0.5, 0.5, 0.02])
+    fitted = head.fit_plan(kinematic + jitter, ego).double()
+    residual = (kinematic + jitter).double() - fitted
+    fit_xy = torch.tensor(least_squares_fit(t.numpy(), (2, 3)))
+    fit_h = torch.tensor(least_squares_fit(t.numpy(), (1, 2, 3)))
+    assert (fit_xy @ residual[..., :2]).abs().max() < 1e-4  # metres: nothing of the basis is left (float32 rounding)
+    assert (fit_h @ residual[..., 2:]).abs().max() < 1e-6
+    assert (fitted - kinematic.double()).abs().max() < jitter.abs().max()
+
+    h, _, hist, n0, ns = _inputs()
+    plain = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(tiny().head, plan_fit="none")).eval()
+    plain.load_state_dict(head.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(head.sample(h, ego, hist, n0, ns), head.fit_plan(plain.sample(h, ego, hist, n0, ns), ego))
+    with pytest.raises(ValueError, match="head.plan_fit"):
+        dataclasses.replace(tiny().head, plan_fit="spline")
