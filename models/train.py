@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -58,7 +59,15 @@ class TrainConfig:
     feature std over the training scenes (drawn from the training generator). Regularises the heads: without
     it they memorise scenes by their features (train PDMS 88, val 72 on 1,500 scenes) instead of reading
     the ego state and the scene (`models/default/README.md`)."""
+    ema_decay: float = 0.0
+    """Exponential moving average of the head weights, updated after every actor step (ema <- d ema +
+    (1 - d) w, DiT's recipe); with d > 0 the scorer pool's head samples and the written heads are the
+    average. 0: the last weights."""
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 def trainable_keys(model: AdaptiveWAM) -> list[str]:
@@ -347,6 +356,26 @@ def world() -> tuple[int, int]:
     return 1, 0
 
 
+@contextmanager
+def averaged_heads(heads: nn.Module, average: dict[str, torch.Tensor]):
+    """Inside the block the heads carry the averaged weights `average` ({name: tensor}, as
+    heads.named_parameters()); their own weights are put back after. No-op for an empty `average`."""
+    if not average:
+        yield
+        return
+    params = dict(heads.named_parameters())
+    live = {k: p.detach().clone() for k, p in params.items()}
+    with torch.no_grad():
+        for k, p in params.items():
+            p.copy_(average[k])
+    try:
+        yield
+    finally:
+        with torch.no_grad():
+            for k, p in params.items():
+                p.copy_(live[k])
+
+
 def grow_pool(model, feats, scenes, pool: ScorerPool, gen: torch.Generator, n_scenes: int) -> None:
     """Head samples of n_scenes random training scenes (all exits), evaluated, join the pool."""
     idx = torch.randperm(len(feats), generator=gen)[:n_scenes]
@@ -420,6 +449,8 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
 
     trained = {f"heads.{k}": p for k, p in model.heads.named_parameters()}
     trained.update({f"scorer.{k}": p for k, p in model.scorer.named_parameters() if not k.startswith("encoder.")})
+    average = ({k: p.detach().clone() for k, p in model.heads.named_parameters()} if tc.ema_decay else {})
+    trained.update({f"ema.heads.{k}": v for k, v in average.items()})
     optimizers = OptimizerGroup(actor=opt_actor, scorer=opt_scorer)
     resume_config = {**dataclasses.asdict(tc), "resume_key": resume_key, "scenes": len(scenes)}
     resume = load_state(Path(state_file), stage="heads", config=resume_config) if state_file else None
@@ -468,6 +499,10 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         opt_actor.zero_grad(set_to_none=True)
         losses.sum().backward()
         opt_actor.step()
+        if average:
+            with torch.no_grad():
+                for k, p in model.heads.named_parameters():
+                    average[k].lerp_(p, 1 - tc.ema_decay)
         losses = _mean_over_ranks(losses.detach(), n_ranks)
         s_loss = scorer_step(pool_t)
 
@@ -478,7 +513,8 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
                 on_step(entry)
         if step + 1 in sample_at:
             model.eval()
-            grow_pool(model, feats, scenes, pool, gen, min(tc.head_sample_scenes, n))
+            with averaged_heads(model.heads, average):
+                grow_pool(model, feats, scenes, pool, gen, min(tc.head_sample_scenes, n))
             pool_t = pool.tensors()
             model.train()
         if (step + 1) % save_every == 0:
@@ -488,6 +524,10 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
     if end < tc.steps:
         model.eval()
         raise TrainingPaused(end, state_file)
+    if average:  # the written heads are the average
+        with torch.no_grad():
+            for k, p in model.heads.named_parameters():
+                p.copy_(average[k])
     for _ in range(tc.final_scorer_steps):
         s_loss = scorer_step(pool_t)
     if tc.final_scorer_steps:

@@ -4,7 +4,9 @@ checkpoint (models.checkpoint) and a JSON training record beside it.
 --stage heads (default) is that imitation stage; --stage grpo refines the heads of --init with planner-only
 GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone; --stage eval
 validates --init on --val (e.g. a held-out slice via --val-from) and writes only the record (--out's .json);
---stage lora adapts the backbone of --init with LoRA jointly with its heads (models/lora_train.py). The heads
+--stage scorer refits only the scorer's trajectory part of --init on its own heads' plans and expert
+perturbations of the first --head-sample-scenes training scenes (--final-scorer-steps updates; the heads and
+every other tensor are kept bit for bit); --stage lora adapts the backbone of --init with LoRA jointly with its heads (models/lora_train.py). The heads
 and grpo stages also train the ego-status MLP on the same scenes and report it in the same val table.
 
 torch is imported only inside run(), never at module level.
@@ -41,7 +43,7 @@ LoRA adaptation (resumable), from the default model or a heads-stage checkpoint:
       --val /tmp/awam_val --out /tmp/l.safetensors --steps 500 --batch 16
 """
 
-STAGES = ("heads", "grpo", "ego-mlp", "eval", "autoencoder", "video", "lora")
+STAGES = ("heads", "grpo", "ego-mlp", "eval", "scorer", "autoencoder", "video", "lora")
 WORLD_MODEL_STAGES = ("autoencoder", "video")  # models/stage_cli.py
 
 
@@ -50,7 +52,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
     parser.add_argument("--stage", choices=STAGES, default="heads",
                         help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
-                             "eval: validate --init, write the record only; autoencoder / video: world-model "
+                             "eval: validate --init, write the record only; scorer: refit the scorer's trajectory "
+                             "part of --init on its own heads' plans (after a head or plan-fit change); autoencoder / video: world-model "
                              "pre-training (models/stage_cli.py); lora: LoRA on the backbone with the heads and the "
                              "video loss from --init (models/lora_train.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
@@ -82,6 +85,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
                         help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
                              "(default: TrainConfig.feature_noise)")
+    parser.add_argument("--ema-decay", type=float, default=None, metavar="D",
+                        help="heads: keep an exponential moving average of the head weights with decay D per step "
+                             "and write it (default: TrainConfig.ema_decay; 0: the last weights)")
     parser.add_argument("--ego-mlp-steps", type=int, default=3000, metavar="N",
                         help="updates of the ego-status MLP baseline (default: 3000)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
@@ -114,7 +120,7 @@ def _check(args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
-    if args.stage in ("grpo", "eval", "lora") and not args.init:
+    if args.stage in ("grpo", "eval", "scorer", "lora") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
     if args.latent_noise < 0 or (args.guidance is not None and not args.guidance >= 0):
         raise ValueError("--latent-noise and --guidance must be >= 0")
@@ -126,6 +132,8 @@ def _check(args) -> None:
         raise ValueError(f"--video-weight must be >= 0, got {args.video_weight}")
     if args.feature_noise is not None and not args.feature_noise >= 0:
         raise ValueError(f"--feature-noise must be >= 0, got {args.feature_noise}")
+    if args.ema_decay is not None and not 0 <= args.ema_decay < 1:
+        raise ValueError(f"--ema-decay must be in [0, 1), got {args.ema_decay}")
     for name in ("max_scenes", "max_val"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
@@ -183,6 +191,17 @@ def run(args) -> int:
             return 2
         import torch.distributed as dist
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if args.stage == "scorer":  # refuse before loading scenes
+        from models.checkpoint import CheckpointError, read_header_metadata
+        try:
+            heads = any(k.startswith("heads.") for k in read_header_metadata(args.init)[1])
+        except (CheckpointError, OSError) as exc:
+            print(f"awam train: {exc}", file=sys.stderr)
+            return 2
+        if not heads:
+            print(f"awam train: --init {args.init} holds no trained heads (heads.*) to refit the scorer for",
+                  file=sys.stderr)
+            return 2
     try:
         train_scenes = _load(args.scenes, args.max_scenes, "train")
         val_scenes = _load(args.val, args.max_val, "val", args.val_from)
@@ -215,6 +234,10 @@ def run(args) -> int:
         model = random_init_model(*parse_random_init(DEFAULT_BASE))
         feature_base = DEFAULT_BASE
     cache = (lambda name: str(Path(args.feature_cache) / f"{name}.safetensors")) if args.feature_cache else (lambda name: None)
+    if args.stage == "scorer":
+        return _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines,
+                           cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress,
+                                                 feature_base), start)
     if args.stage == "eval":
         val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
         metrics = validate(model, val_feats, val_scenes, baselines)
@@ -254,6 +277,7 @@ def run(args) -> int:
                              **({"batch": args.batch} if args.batch else {}),
                              **({"steps": args.steps} if args.steps else {}),
                              **({"feature_noise": args.feature_noise} if args.feature_noise is not None else {}),
+                             **({"ema_decay": args.ema_decay} if args.ema_decay is not None else {}),
                              head_sample_points=args.head_sample_points, head_sample_scenes=args.head_sample_scenes,
                              final_scorer_steps=args.final_scorer_steps)
             log = train(model, train_feats, train_scenes, tc, progress=progress, **resume)
@@ -304,6 +328,36 @@ def run(args) -> int:
     else:
         print(f"\nactor loss {first.actor_loss:.4f} -> {last.actor_loss:.4f} (sum of {len(last.exit_losses)} exits), "
               f"scorer BCE {first.scorer_loss:.4f} -> {last.scorer_loss:.4f}; {record['seconds']:.0f} s")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {record_path}")
+    return 0
+
+
+def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
+    """--stage scorer: models.lora_train.refit_scorer on the first --head-sample-scenes training scenes, then
+    the val table; writes an overlay with every tensor --init carried (only scorer.traj_mlp.* / scorer.heads.*
+    change) and the record."""
+    import time
+
+    from models.checkpoint import save_overlay_checkpoint
+    from models.lora_train import refit_scorer
+    from models.train import DEFAULT_BASE, format_metrics, validate
+    from scenes.progress import progress
+
+    if args.final_scorer_steps < 1:
+        print("awam train: --stage scorer needs --final-scorer-steps >= 1", file=sys.stderr)
+        return 2
+    refit = refit_scorer(model, train_scenes[:args.head_sample_scenes], args.final_scorer_steps, args.seed, progress)
+    metrics = validate(model, val_feats, val_scenes, baselines)
+    out = save_overlay_checkpoint(model, DEFAULT_BASE, init_keys, args.out)
+    record = {"stage": "scorer", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
+              "scorer": refit, "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
+              "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
+              "val_metrics": metrics, "seconds": round(time.perf_counter() - start, 1)}
+    record_path = Path(args.record) if args.record else out.with_suffix(".json")
+    record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+    print(format_metrics(metrics))
+    print(f"\nscorer pool BCE {refit['pool_bce_before']} -> {refit['pool_bce_after']} ({refit['candidates']} candidates, "
+          f"{refit['steps']} steps); {record['seconds']:.0f} s")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {record_path}")
     return 0
 

@@ -2,6 +2,8 @@
 committed default checkpoint (loaded, not exported: the lead's demo test exports it)."""
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import subprocess
 import sys
@@ -186,6 +188,48 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
     assert not (tmp_path / "m.safetensors").exists()
 
 
+def test_heads_ema_writes_the_average_of_the_step_weights_and_resumes(tmp_path):
+    """ema_decay d: the written heads are e_k = d e_(k-1) + (1 - d) w_k over the live weights w_k after each
+    step (e_0 the init), the live weights being those of a run without the average; a paused and resumed
+    run writes the same average."""
+    from models.train import TrainingPaused, train
+
+    torch.set_num_threads(1)
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:2]]
+    feats = scene_features(random_init_model("tiny", 0), scenes)
+    tc = TrainConfig(steps=4, batch=4, lr=2e-3, head_sample_points=2, head_sample_scenes=1, final_scorer_steps=1)
+    live = []
+    for k in range(1, tc.steps + 1):
+        model = random_init_model("tiny", 0)
+        if k < tc.steps:
+            with pytest.raises(TrainingPaused):
+                train(model, feats, scenes, tc, stop_after=k)
+        else:
+            train(model, feats, scenes, tc)
+        live.append({n: p.detach().clone() for n, p in model.heads.named_parameters()})
+    d = 0.5
+    expected = {n: p.detach().clone() for n, p in random_init_model("tiny", 0).heads.named_parameters()}
+    for w in live:
+        expected = {n: d * e + (1 - d) * w[n] for n, e in expected.items()}
+    averaged = random_init_model("tiny", 0)
+    train(averaged, feats, scenes, dataclasses.replace(tc, ema_decay=d))
+    got = dict(averaged.heads.named_parameters())
+    assert any(not torch.equal(expected[n], live[-1][n]) for n in expected)  # the average is not the last weights
+    for n in expected:
+        torch.testing.assert_close(got[n], expected[n], rtol=1e-5, atol=1e-6)
+
+    state = tmp_path / "e.state.pt"
+    with pytest.raises(TrainingPaused):
+        train(random_init_model("tiny", 0), feats, scenes, dataclasses.replace(tc, ema_decay=d), state_file=state,
+              save_every=1, stop_after=2)
+    resumed = random_init_model("tiny", 0)
+    train(resumed, feats, scenes, dataclasses.replace(tc, ema_decay=d), state_file=state, save_every=1)
+    for n, p in resumed.state_dict().items():
+        assert torch.equal(p, averaged.state_dict()[n]), n
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
 def test_heads_training_resumed_from_its_state_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     """A killed heads stage continues where its last resume point left it (scorer pool, both optimizers,
     the generator), bit for bit on one thread; a resume point of another config is refused."""
@@ -217,3 +261,30 @@ def test_heads_training_resumed_from_its_state_gives_the_weights_of_an_uninterru
     assert [e.step for e in log_a] == [e.step for e in log_b] and log_a[-1].scorer_loss == log_b[-1].scorer_loss
     with pytest.raises(TrainStateError, match="another config"):
         train(random_init_model("tiny", 0), feats, scenes, tc, state_file=state, resume_key="other scenes")
+
+
+def test_scorer_stage_refits_only_the_scorer_trajectory_part(tmp_path):
+    """awam train --stage scorer: the written overlay keeps every tensor --init carried bit for bit except
+    scorer.traj_mlp.* / scorer.heads.*, which move; the record names the refit; an init without heads is
+    refused before any work."""
+    init = default_checkpoint_path()
+    out = tmp_path / "s.safetensors"
+    cmd = [sys.executable, "-m", "awam", "train", "--stage", "scorer", "--scenes", str(FIXTURES), "--max-scenes", "3",
+           "--val", str(FIXTURES), "--val-from", "8", "--max-val", "1", "--head-sample-scenes", "2",
+           "--final-scorer-steps", "2", "--ego-mlp-steps", "5", "--threads", "1"]
+    proc = subprocess.run(cmd + ["--init", str(init), "--out", str(out)], capture_output=True, text=True, cwd=ROOT,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    before, after = load_file(str(init)), load_file(str(out))
+    assert set(before) == set(after)
+    moved = sorted(k for k in before if not torch.equal(before[k], after[k]))
+    assert moved and all(k.startswith(("scorer.traj_mlp.", "scorer.heads.")) for k in moved)
+    record = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+    assert record["stage"] == "scorer" and record["scorer"]["refit"] and record["scorer"]["scenes"] == 2
+    assert record["scorer"]["steps"] == 2 and "exit 30" in record["val_metrics"]["per_exit"]
+
+    no_heads = ROOT / "models" / "default" / "world-autoencoder.safetensors"
+    refused = subprocess.run(cmd + ["--init", str(no_heads), "--out", str(tmp_path / "n.safetensors")],
+                             capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert refused.returncode == 2 and "holds no trained heads" in refused.stderr
+    assert not (tmp_path / "n.safetensors").exists()
