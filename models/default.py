@@ -14,5 +14,7 @@ def default_checkpoint_path() -> Path:
 
 
 def default_record_path() -> Path:
-    """models/default/training.json: command, data, steps, val metrics and date of the default checkpoint."""
+    """models/default/training.json: command, data, steps, val metrics and date of the heads stage of the
+    default checkpoint. The stages after it keep their own records beside it: the decoder fine-tune the
+    last entry of world-model.json, the scorer refit scorer-refit.json, the RL stage grpo.json."""
     return Path(__file__).resolve().parent / "default" / DEFAULT_RECORD_NAME

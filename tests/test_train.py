@@ -176,6 +176,13 @@ def test_committed_default_checkpoint_loads_and_is_small():
     # file was then re-stamped with the current config, so the sizes differ by the config text only
     world = json.loads((path.parent / "world-model.json").read_text(encoding="utf-8"))
     assert world[-1]["train_config"]["decoder_only"] and world[-1]["stage"] == "autoencoder"
+    # then the scorer refit on the fitted plans and, last, RL on the heads (their own records)
+    refit = json.loads((path.parent / "scorer-refit.json").read_text(encoding="utf-8"))
+    assert refit["stage"] == "scorer" and refit["scorer"]["refit"] and refit["scorer"]["steps"] == 3000
+    rl = json.loads((path.parent / "grpo.json").read_text(encoding="utf-8"))
+    assert rl["stage"] == "grpo" and rl["train_config"]["steps"] == 400 and rl["train_config"]["group"] == 8
+    assert abs(rl["checkpoint_bytes"] - path.stat().st_size) < 2**16
+    assert set(rl["val_metrics"]["per_exit"]) == set(rl["val_metrics_before_grpo"]["per_exit"])
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path):
