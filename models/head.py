@@ -12,7 +12,8 @@ Shapes (B batch, L scene tokens, D backbone width, E = cfg.width, T = horizon = 
   history [B, 12] = (x_m, y_m, heading_rad) of the 4 history poses, oldest first (current pose last).
   trajectories [B, T, A] in metres / radians, current rear-axle frame; the DiT works on the min-max
   normalised values in [-1, 1] of the poses (cfg.target "absolute", ReCogDrive) or of the poses minus the
-  constant-velocity extrapolation of ego_status's velocity ("cv-residual").
+  constant-velocity extrapolation of ego_status's velocity ("cv-residual"). The sampler returns the plan
+  after cfg.plan_fit (the tiny preset: its kinematic cubic fit, a fixed linear map inside the graph).
 """
 from __future__ import annotations
 
