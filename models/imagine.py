@@ -16,6 +16,11 @@ import torch
 from models.flow_matching import cfg_combine, euler_step, sampling_schedule
 
 
+def guidance_of(model, guidance: float | None) -> float:
+    """The CFG scale to sample with: `guidance` when given, else the model config's noise.guidance."""
+    return model.cfg.noise.guidance if guidance is None else float(guidance)
+
+
 @torch.no_grad()
 def sampler_step(model, z0: torch.Tensor, x: torch.Tensor, cond: torch.Tensor, uncond: torch.Tensor,
                  timestep: float, sigma: float, sigma_next: float, guidance: float) -> torch.Tensor:
@@ -34,7 +39,7 @@ def imagine_latents(model, z0: torch.Tensor, token_ids: torch.Tensor, noise: tor
     shape) after the first `steps` (default all) steps of the schedule, at CFG scale `guidance` (default
     model.cfg.noise.guidance)."""
     timesteps, sigmas = sampling_schedule(model.cfg.noise)
-    guidance = model.cfg.noise.guidance if guidance is None else float(guidance)
+    guidance = guidance_of(model, guidance)
     cond = model.text_encoder(token_ids)
     uncond = torch.zeros_like(cond)
     x = noise

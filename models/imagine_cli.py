@@ -54,13 +54,13 @@ def _imagine_checkpoint(args, scene):
 
     from models.autoencoder import to_model_input
     from models.checkpoint import load_checkpoint
-    from models.imagine import decode_frames, imagine_latents
+    from models.imagine import decode_frames, guidance_of, imagine_latents
     from models.video_train import caption_tokens
     from runtime.noise import draw_plan_noise
 
     torch.set_num_threads(args.threads)
     model = load_checkpoint(args.source)
-    guidance = model.cfg.noise.guidance if args.guidance is None else float(args.guidance)
+    guidance = guidance_of(model, args.guidance)
     start = time.perf_counter()
     z0 = model.image_encoder.encode(to_model_input(scene.camera[None]))
     tokens = torch.from_numpy(caption_tokens(model, scene)[None])

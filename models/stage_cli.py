@@ -81,10 +81,10 @@ def imagine_metrics(model, val, seed: int = 0, guidance: float | None = None) ->
     import torch
 
     from models.autoencoder import to_model_input, to_uint8
-    from models.imagine import imagine_scenes
+    from models.imagine import guidance_of, imagine_scenes
     from runtime.video import FUTURE_FRAME_TIMES_S, psnr
 
-    guidance = model.cfg.noise.guidance if guidance is None else float(guidance)
+    guidance = guidance_of(model, guidance)
     imagined = imagine_scenes(model, val, seed=seed, guidance=guidance)
     out = {"scenes": len(val), "guidance": guidance, "noise_seed": seed}
     for k, t_s in enumerate(FUTURE_FRAME_TIMES_S):

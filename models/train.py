@@ -363,17 +363,12 @@ def averaged_heads(heads: nn.Module, average: dict[str, torch.Tensor]):
     if not average:
         yield
         return
-    params = dict(heads.named_parameters())
-    live = {k: p.detach().clone() for k, p in params.items()}
-    with torch.no_grad():
-        for k, p in params.items():
-            p.copy_(average[k])
+    live = {k: p.detach().clone() for k, p in heads.named_parameters()}
+    heads.load_state_dict(average, strict=False)
     try:
         yield
     finally:
-        with torch.no_grad():
-            for k, p in params.items():
-                p.copy_(live[k])
+        heads.load_state_dict(live, strict=False)
 
 
 def grow_pool(model, feats, scenes, pool: ScorerPool, gen: torch.Generator, n_scenes: int) -> None:
@@ -525,9 +520,7 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
         model.eval()
         raise TrainingPaused(end, state_file)
     if average:  # the written heads are the average
-        with torch.no_grad():
-            for k, p in model.heads.named_parameters():
-                p.copy_(average[k])
+        model.heads.load_state_dict(average, strict=False)
     for _ in range(tc.final_scorer_steps):
         s_loss = scorer_step(pool_t)
     if tc.final_scorer_steps:
