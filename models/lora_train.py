@@ -23,7 +23,7 @@ seed on one thread (the LoRA dropout draws from the global torch RNG, which ever
 loop's generator).
 
 End: the adapter is written unmerged, then merged (W + alpha / r B A); the scorer's trajectory part is
-refit briefly on the merged model's head samples (`refit_scorer`; --final-scorer-steps 0: not refit, the
+refit briefly on the merged model's head samples (models.scorer_fit.refit_scorer; --final-scorer-steps 0: not refit, the
 record says so); val metrics (models.train.validate) and the video val loss before / after. Files
 (docs/training.md, "LoRA stage"): `<out>` the merged overlay checkpoint (export it unchanged),
 `<out stem>.adapter/` the peft adapter directory, `<out stem>.unmerged.safetensors` the base the adapter
@@ -45,6 +45,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
+
+from models.scorer_fit import refit_scorer
 
 
 @dataclass(frozen=True)
@@ -178,49 +180,6 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
         model.eval()
         for p in model.parameters():
             p.requires_grad_(False)
-
-
-def refit_scorer(model, scenes, steps: int, seed: int, progress=None) -> dict:
-    """A short refit of the scorer's trajectory part (models.train pieces: perturbation candidates and the
-    model's own head samples on `scenes`, scored by the evaluator; soft-label BCE, TrainConfig's scorer lr
-    and batch) for the heads and features after LoRA. The scorer's image feature reads no backbone weight,
-    so only the candidate distribution changed. Returns the refit's summary for the record."""
-    from models.train import (ScorerObjective, ScorerPool, TrainConfig, evaluate_components, perturbations,
-                              sample_exits, scene_features)
-
-    tc = TrainConfig()
-    feats = scene_features(model, scenes)
-    rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
-    samples = sample_exits(model, feats, torch.arange(len(feats))).numpy()
-    pool = ScorerPool()
-    items = progress(range(len(scenes)), len(scenes), "scorer candidates") if progress else range(len(scenes))
-    for i in items:
-        candidates = np.concatenate([perturbations(scenes[i], rng), samples[i]])
-        pool.add(i, candidates, evaluate_components(scenes[i], candidates)[0])
-    scene, traj, target = pool.tensors()
-    objective = ScorerObjective(model.scorer)
-    params = [p for n, p in model.scorer.named_parameters() if not n.startswith("encoder.")]
-    optimizer = torch.optim.AdamW(params, lr=tc.scorer_lr, weight_decay=tc.weight_decay)
-
-    def pool_loss() -> float:
-        with torch.no_grad():
-            return round(float(objective(feats.scorer_feature[scene], traj, target)), 5)
-
-    before = pool_loss()
-    for p in params:
-        p.requires_grad_(True)
-    model.scorer.train()
-    for _ in range(steps):
-        sidx = torch.randint(0, len(scene), (tc.scorer_batch,), generator=gen)
-        loss = objective(feats.scorer_feature[scene[sidx]], traj[sidx], target[sidx])
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-    model.scorer.eval()
-    for p in params:
-        p.requires_grad_(False)
-    return {"refit": True, "scenes": len(scenes), "candidates": int(len(scene)), "steps": steps, "lr": tc.scorer_lr,
-            "batch": tc.scorer_batch, "seed": seed, "pool_bce_before": before, "pool_bce_after": pool_loss()}
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -4,10 +4,12 @@ checkpoint (models.checkpoint) and a JSON training record beside it.
 --stage heads (default) is that imitation stage; --stage grpo refines the heads of --init with planner-only
 GRPO (models.grpo); --stage ego-mlp trains the ego-status MLP baseline (models.ego_mlp) alone; --stage eval
 validates --init on --val (e.g. a held-out slice via --val-from) and writes only the record (--out's .json);
---stage scorer refits only the scorer's trajectory part of --init on its own heads' plans and expert
-perturbations of the first --head-sample-scenes training scenes (--final-scorer-steps updates; the heads and
-every other tensor are kept bit for bit); --stage lora adapts the backbone of --init with LoRA jointly with its heads (models/lora_train.py). The heads
-and grpo stages also train the ego-status MLP on the same scenes and report it in the same val table.
+--stage scorer refits the scorer's trajectory part of --init (with --train-scorer-encoder its ViT too) on
+its own heads' plans and expert perturbations of the first --head-sample-scenes training scenes
+(--final-scorer-steps updates, models/scorer_fit.py; the heads and every other tensor are kept bit for
+bit); --stage lora adapts the backbone of --init with LoRA jointly with its heads (models/lora_train.py).
+The heads and grpo stages also train the ego-status MLP on the same scenes and report it in the same val
+table.
 
 torch is imported only inside run(), never at module level.
 """
@@ -22,7 +24,8 @@ from pathlib import Path
 EPILOG = """\
 The base (backbone, image and text encoders, scorer ViT) stays frozen: random-init:tiny:0, or the checkpoint
 --init (e.g. the world model of --stage video); only heads.* and scorer.traj_mlp.* / scorer.heads.* are
-trained, and written together with the tensors --init carried. Deterministic per --seed on one thread.
+trained (and the scorer ViT by --stage scorer --train-scorer-encoder), and written together with the
+tensors --init carried. Deterministic per --seed on one thread.
 
 example:
   awam scenes generate --n 1500 --split train --seed 0 --out /tmp/awam_train --workers 2
@@ -69,7 +72,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="CKPT", help="overlay checkpoint to write (.safetensors)")
     parser.add_argument("--steps", type=int, default=None,
                         help="updates (default: heads 3000, grpo 200, autoencoder 3000, video 2000)")
-    parser.add_argument("--batch", type=int, default=None, help="batch (default: heads 64, autoencoder 32, video 32)")
+    parser.add_argument("--batch", type=int, default=None, help="batch (default: heads 64, autoencoder 32, video 32; grpo: scenes per update, 4, each one group)")
     parser.add_argument("--lr", type=float, default=None,
                         help="peak learning rate (default: the stage's config, TrainConfig.lr / GRPOConfig.lr)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
@@ -82,6 +85,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "training scenes of the scorer refit")
     parser.add_argument("--final-scorer-steps", type=int, default=300, 
                         help="scorer-only steps at the end (lora: the scorer refit; 0: not refit)")
+    parser.add_argument("--train-scorer-encoder", action="store_true",
+                        help="scorer: train the scorer's DINOv2-style ViT too (scorer.encoder.*), on the scenes' scorer "
+                             "images; without it only the trajectory MLP and component heads move")
+    parser.add_argument("--encoder-lr", type=float, default=3e-4, metavar="LR",
+                        help="scorer with --train-scorer-encoder: the ViT's peak learning rate (default: 3e-4)")
     parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
                         help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
                              "(default: TrainConfig.feature_noise)")
@@ -128,6 +136,10 @@ def _check(args) -> None:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
+    if not args.encoder_lr > 0:
+        raise ValueError(f"--encoder-lr must be > 0, got {args.encoder_lr}")
+    if args.train_scorer_encoder and args.stage != "scorer":
+        raise ValueError("--train-scorer-encoder belongs to --stage scorer")
     if args.video_weight is not None and not args.video_weight >= 0:
         raise ValueError(f"--video-weight must be >= 0, got {args.video_weight}")
     if args.feature_noise is not None and not args.feature_noise >= 0:
@@ -268,6 +280,7 @@ def run(args) -> int:
             before = validate(model, val_feats, val_scenes, baselines)
             print("before GRPO:\n" + format_metrics(before) + "\n", flush=True)
             tc = GRPOConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+                            **({"scenes_per_step": args.batch} if args.batch else {}),
                             **({"steps": args.steps} if args.steps else {}))
             glog = train_grpo(model, train_feats, train_scenes, tc, progress=progress, **resume)
             log = [StepLog(e["step"], e["loss"], e["reward"], None) for e in glog]
@@ -333,22 +346,29 @@ def run(args) -> int:
 
 
 def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
-    """--stage scorer: models.lora_train.refit_scorer on the first --head-sample-scenes training scenes, then
-    the val table; writes an overlay with every tensor --init carried (only scorer.traj_mlp.* / scorer.heads.*
-    change) and the record."""
+    """--stage scorer: models.scorer_fit.refit_scorer on the first --head-sample-scenes training scenes, then
+    the val table (with the val scenes' image features recomputed when the ViT trained); writes an overlay
+    with every tensor --init carried plus the ones the refit moved (scorer.traj_mlp.* / scorer.heads.*, and
+    scorer.encoder.* with --train-scorer-encoder) and the record."""
+    import dataclasses
     import time
 
     from models.checkpoint import save_overlay_checkpoint
-    from models.lora_train import refit_scorer
+    from models.scorer_fit import image_features, refit_scorer, scorer_images
     from models.train import DEFAULT_BASE, format_metrics, validate
     from scenes.progress import progress
 
     if args.final_scorer_steps < 1:
         print("awam train: --stage scorer needs --final-scorer-steps >= 1", file=sys.stderr)
         return 2
-    refit = refit_scorer(model, train_scenes[:args.head_sample_scenes], args.final_scorer_steps, args.seed, progress)
+    refit = refit_scorer(model, train_scenes[:args.head_sample_scenes], args.final_scorer_steps, args.seed, progress,
+                         train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr)
+    keys = set(init_keys) | {k for k in model.state_dict() if k.startswith(("scorer.traj_mlp.", "scorer.heads."))}
+    if args.train_scorer_encoder:
+        val_feats = dataclasses.replace(val_feats, scorer_feature=image_features(model.scorer, scorer_images(model, val_scenes)))
+        keys |= {k for k in model.state_dict() if k.startswith("scorer.encoder.")}
     metrics = validate(model, val_feats, val_scenes, baselines)
-    out = save_overlay_checkpoint(model, DEFAULT_BASE, init_keys, args.out)
+    out = save_overlay_checkpoint(model, DEFAULT_BASE, sorted(keys), args.out)
     record = {"stage": "scorer", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
               "scorer": refit, "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
               "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},

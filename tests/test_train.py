@@ -295,3 +295,40 @@ def test_scorer_stage_refits_only_the_scorer_trajectory_part(tmp_path):
                              capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert refused.returncode == 2 and "holds no trained heads" in refused.stderr
     assert not (tmp_path / "n.safetensors").exists()
+
+
+def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
+    """--train-scorer-encoder: scorer.encoder.* moves too (and only the scorer moves); the val table is
+    computed on the trained ViT's image features, not on the stale ones of --init (its per-exit mean Q is
+    what the written checkpoint gives on a fresh feature pass); the flag is refused outside --stage scorer."""
+    from models.train import validate
+
+    init = default_checkpoint_path()
+    out = tmp_path / "v.safetensors"
+    cmd = [sys.executable, "-m", "awam", "train", "--stage", "scorer", "--scenes", str(FIXTURES), "--max-scenes", "3",
+           "--val", str(FIXTURES), "--val-from", "8", "--max-val", "1", "--head-sample-scenes", "3",
+           "--final-scorer-steps", "12", "--train-scorer-encoder", "--encoder-lr", "1e-3", "--ego-mlp-steps", "5",
+           "--threads", "1"]
+    proc = subprocess.run(cmd + ["--init", str(init), "--out", str(out)], capture_output=True, text=True, cwd=ROOT,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    before, after = load_file(str(init)), load_file(str(out))
+    moved = sorted(k for k in set(before) | set(after) if k not in before or not torch.equal(before[k], after[k]))
+    assert any(k.startswith("scorer.encoder.blocks.") for k in moved) and "scorer.encoder.pos_embed" in moved
+    assert any(k.startswith("scorer.heads.") for k in moved) and all(k.startswith("scorer.") for k in moved)
+    record = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+    refit = record["scorer"]
+    assert refit["train_encoder"] and refit["encoder_lr"] == 1e-3 and refit["candidates"] == 3 * (11 + 6)
+    assert refit["pool_bce_after"] < refit["pool_bce_before"], refit
+
+    model = load_checkpoint(out)
+    val = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[8:9]]
+    fresh = validate(model, scene_features(model, val), val)
+    for name, row in record["val_metrics"]["per_exit"].items():
+        assert row["q_mean"] == pytest.approx(fresh["per_exit"][name]["q_mean"], abs=1e-6), name
+
+    wrong = subprocess.run([sys.executable, "-m", "awam", "train", "--stage", "grpo", "--train-scorer-encoder",
+                            "--init", str(init), "--scenes", str(FIXTURES), "--val", str(FIXTURES),
+                            "--out", str(tmp_path / "g.safetensors")], capture_output=True, text=True, cwd=ROOT,
+                           timeout=600)
+    assert wrong.returncode == 2 and "--train-scorer-encoder" in wrong.stderr
