@@ -16,5 +16,6 @@ def default_checkpoint_path() -> Path:
 def default_record_path() -> Path:
     """models/default/training.json: command, data, steps, val metrics and date of the heads stage of the
     default checkpoint. The stages after it keep their own records beside it: the decoder fine-tune the
-    last entry of world-model.json, the scorer refit scorer-refit.json, the RL stage grpo.json."""
+    last entry of world-model.json, the scorer refit scorer-refit.json, the RL stage grpo.json, and the
+    scorer refit with its ViT trained scorer-vit.json."""
     return Path(__file__).resolve().parent / "default" / DEFAULT_RECORD_NAME

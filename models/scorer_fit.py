@@ -117,7 +117,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
             if pbar is not None:
                 pbar.update(1)
                 if step % 10 == 0 or step == steps - 1:
-                    pbar.set_postfix_str(f"bce {float(loss):.4f}", refresh=False)
+                    pbar.set_postfix_str(f"bce {float(loss.detach()):.4f}", refresh=False)
     finally:
         if pbar is not None:
             pbar.close()

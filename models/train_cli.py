@@ -372,7 +372,8 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
     record = {"stage": "scorer", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
               "scorer": refit, "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
               "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
-              "val_metrics": metrics, "seconds": round(time.perf_counter() - start, 1)}
+              "val_metrics": metrics, "seconds": round(time.perf_counter() - start, 1),
+              "checkpoint_bytes": out.stat().st_size}
     record_path = Path(args.record) if args.record else out.with_suffix(".json")
     record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     print(format_metrics(metrics))

@@ -170,7 +170,7 @@ def test_committed_default_checkpoint_loads_and_is_small():
     for prefix in ("backbone.blocks.29.", "text_encoder.", "image_encoder.decoder.", "heads.5.", "scorer.heads."):
         assert any(k.startswith(prefix) for k in table), prefix
     record = json.loads(default_record_path().read_text(encoding="utf-8"))
-    assert record["base"] == DEFAULT_BASE and abs(record["checkpoint_bytes"] - path.stat().st_size) < 2**16
+    assert record["base"] == DEFAULT_BASE
     assert set(record["val_metrics"]["per_exit"]) == {f"exit {l}" for l in model.cfg.exits}
     # the decoder was fine-tuned after the heads stage (its own record, the last world-model entry); the
     # file was then re-stamped with the current config, so the sizes differ by the config text only
@@ -181,8 +181,14 @@ def test_committed_default_checkpoint_loads_and_is_small():
     assert refit["stage"] == "scorer" and refit["scorer"]["refit"] and refit["scorer"]["steps"] == 3000
     rl = json.loads((path.parent / "grpo.json").read_text(encoding="utf-8"))
     assert rl["stage"] == "grpo" and rl["train_config"]["steps"] == 400 and rl["train_config"]["group"] == 8
-    assert abs(rl["checkpoint_bytes"] - path.stat().st_size) < 2**16
     assert set(rl["val_metrics"]["per_exit"]) == set(rl["val_metrics_before_grpo"]["per_exit"])
+    # last, the scorer with its ViT trained on the RL heads' plans: the ViT is in the file, and the file
+    # is the heads-stage file plus it (the ViT's 0.53 M float32 parameters, give or take the header)
+    vit = json.loads((path.parent / "scorer-vit.json").read_text(encoding="utf-8"))
+    assert vit["stage"] == "scorer" and vit["scorer"]["train_encoder"] and vit["scorer"]["steps"] == 3000
+    assert any(k.startswith("scorer.encoder.blocks.") for k in table)
+    vit_bytes = 4 * sum(model.state_dict()[k].numel() for k in table if k.startswith("scorer.encoder."))
+    assert abs(rl["checkpoint_bytes"] + vit_bytes - path.stat().st_size) < 2**16
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path):
