@@ -219,9 +219,9 @@ def run_lora_stage(args) -> int:
     from models.checkpoint import (CheckpointError, load_checkpoint, read_header_metadata, save_overlay_checkpoint,
                                    state_dict_sha256)
     from models.lora import add_lora, merge_lora, save_adapter_dir
-    from models.stage_cli import overlap_message, scene_summary, stop_file_path
+    from models.stage_cli import overlap_message, run_resumable, scene_summary, stop_file_path
     from models.train import DEFAULT_BASE, format_metrics, scene_features, trainable_keys, validate
-    from models.train_state import TrainStateError, append_record, command_line, state_path
+    from models.train_state import append_record, command_line, state_path
     from models.video_train import caption_tokens, encode_scenes, validation_loss
     from scenes.io import SceneFileError
     from scenes.progress import progress
@@ -262,16 +262,12 @@ def run_lora_stage(args) -> int:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)  # peft's kaiming init of lora_A
         add_lora(model, cfg.rank, cfg.alpha, cfg.dropout)
-    try:
-        log, done = train_lora(model, data, cfg, run_config=run_config, state_file=state_path(args.out),
-                               save_every=args.save_every, stop_after=args.stop_after,
-                               stop_file=stop_file_path(args.out))
-    except TrainStateError as exc:
-        print(f"awam train: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; resume point {state_path(args.out)}: run the same command to continue", file=sys.stderr)
-        return 130
+    result, code = run_resumable(state_path(args.out), train_lora, model, data, cfg, run_config=run_config,
+                                 state_file=state_path(args.out), save_every=args.save_every,
+                                 stop_after=args.stop_after, stop_file=stop_file_path(args.out))
+    if code is not None:
+        return code
+    log, done = result
     del data
     save_adapter_dir(model, paths["adapter"], cfg.rank, cfg.alpha, cfg.dropout)
     merge_lora(model)

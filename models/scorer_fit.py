@@ -21,7 +21,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from awam.progress import bar
 from models.scorer import TrajectoryScorer
 
 
@@ -63,22 +62,29 @@ def candidate_table(model, feats, scenes, seed: int, progress=None) -> tuple[tor
 
 
 def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_encoder: bool = False,
-                 encoder_lr: float = 3e-4, scenes_per_step: int = 32, warmup: int = 100) -> dict:
-    """Refit the scorer on `scenes` for `steps` updates (AdamW, TrainConfig's scorer lr and weight decay);
-    the module's docstring gives the two modes. The model's other tensors are untouched. Returns the refit's
-    summary for the record: pool BCE (over every candidate, at the current encoder) before and after."""
+                 encoder_lr: float = 3e-4, scenes_per_step: int = 32, warmup: int = 100, state_file=None,
+                 save_every: int = 100, stop_after: int | None = None, stop_file=None, resume_key: str = "") -> dict:
+    """Refit the scorer on `scenes` for `steps` updates (AdamW, TrainConfig's scorer lr and weight decay, no
+    gradient clipping); the module's docstring gives the two modes. The model's other tensors are
+    untouched. Returns the refit's summary for the record: pool BCE (over every candidate, at the current
+    encoder) before and after, and `steps_done`.
+
+    Resumable (models.train_state.run_loop, stage "scorer"): with `state_file` a resume point is written every
+    `save_every` steps and where the call ends (`stop_after` total steps, or `stop_file` appearing); the same
+    call again continues it. Its config holds `resume_key` (the caller's identity of the starting weights and
+    scenes) and every setting, so another start is refused rather than mixed. The candidate table is
+    rebuilt on resume: it depends only on the heads, the scenes and `seed`, none of which the refit moves."""
     from models.train import ScorerObjective, TrainConfig, scene_features
+    from models.train_state import run_loop
 
     if steps < 1 or scenes_per_step < 1 or warmup < 0 or not encoder_lr > 0:
         raise ValueError("refit_scorer: steps and scenes_per_step must be >= 1, warmup >= 0, encoder_lr > 0")
     tc = TrainConfig()
     scorer = model.scorer
     feats = scene_features(model, scenes)
-    gen = torch.Generator().manual_seed(seed)
     traj, target = candidate_table(model, feats, scenes, seed, progress)
     n, k = traj.shape[:2]
     images = scorer_images(model, scenes) if train_encoder else None
-    objective = ScorerObjective(scorer)
 
     def current_features() -> torch.Tensor:
         return image_features(scorer, images) if train_encoder else feats.scorer_feature
@@ -88,45 +94,47 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
             logits = scorer.score_logits(current_features(), traj)
             return round(float(F.binary_cross_entropy_with_logits(logits, target)), 5)
 
+    params = {f"scorer.{name}": p for name, p in scorer.named_parameters()
+              if train_encoder or not name.startswith("encoder.")}
     head_params = [p for name, p in scorer.named_parameters() if not name.startswith("encoder.")]
-    groups = [{"params": head_params, "lr": tc.scorer_lr}]
+    groups = [{"params": head_params}]
     if train_encoder:
-        groups.append({"params": list(scorer.encoder.parameters()), "lr": encoder_lr})
-    trained = [p for g in groups for p in g["params"]]
-    optimizer = torch.optim.AdamW(groups, weight_decay=tc.weight_decay)
+        groups.append({"params": list(scorer.encoder.parameters())})
+    optimizer = torch.optim.AdamW(groups, lr=tc.scorer_lr, weight_decay=tc.weight_decay)
+
+    def lr_fn(step: int) -> list[float]:
+        """The trajectory part at the scorer lr; the ViT at encoder_lr after a linear warm-up."""
+        return [tc.scorer_lr] + ([encoder_lr * min(1.0, (step + 1) / max(warmup, 1))] if train_encoder else [])
+
+    objective = ScorerObjective(scorer)
+    flat_scene = torch.arange(n).repeat_interleave(k)
+    flat_traj, flat_target = traj.reshape(n * k, *traj.shape[2:]), target.reshape(n * k, -1)
+
+    def loss_fn(step, rng, generator):
+        if train_encoder:  # every candidate of scenes_per_step scenes, on their ViT features
+            idx = torch.randint(0, n, (scenes_per_step,), generator=generator)
+            logits = scorer.score_logits(scorer.image_feature(images[idx]), traj[idx])
+            return F.binary_cross_entropy_with_logits(logits, target[idx]), {}
+        rows = torch.randint(0, n * k, (tc.scorer_batch,), generator=generator)
+        return objective(feats.scorer_feature[flat_scene[rows]], flat_traj[rows], flat_target[rows]), {}
+
+    settings = {"steps": steps, "seed": seed, "lr": tc.scorer_lr, "weight_decay": tc.weight_decay,
+                "batch": scenes_per_step * k if train_encoder else tc.scorer_batch, "train_encoder": train_encoder}
+    if train_encoder:
+        settings.update({"encoder_lr": encoder_lr, "scenes_per_step": scenes_per_step, "warmup": warmup})
     before = pool_loss()
-    for p in trained:
+    for p in params.values():
         p.requires_grad_(True)
     scorer.train()
-    flat_scene = torch.arange(n).repeat_interleave(k)
-    flat_traj, flat_target = traj.reshape(n * k, 1, *traj.shape[2:]), target.reshape(n * k, -1)
-    pbar = bar(steps, "scorer") if progress else None  # the batch BCE in its postfix
     try:
-        for step in range(steps):
-            if train_encoder:
-                optimizer.param_groups[1]["lr"] = encoder_lr * min(1.0, (step + 1) / max(warmup, 1))
-                idx = torch.randint(0, n, (scenes_per_step,), generator=gen)
-                logits = scorer.score_logits(scorer.image_feature(images[idx]), traj[idx])
-                loss = F.binary_cross_entropy_with_logits(logits, target[idx])
-            else:
-                rows = torch.randint(0, n * k, (tc.scorer_batch,), generator=gen)
-                loss = objective(feats.scorer_feature[flat_scene[rows]], flat_traj[rows, 0], flat_target[rows])
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            if pbar is not None:
-                pbar.update(1)
-                if step % 10 == 0 or step == steps - 1:
-                    pbar.set_postfix_str(f"bce {float(loss.detach()):.4f}", refresh=False)
+        log, done = run_loop(stage="scorer", config={**settings, "resume_key": resume_key, "candidates": n * k},
+                             steps=steps, params=params, optimizer=optimizer, lr_fn=lr_fn, loss_fn=loss_fn,
+                             seed=seed, state_file=state_file, save_every=save_every, grad_clip=None,
+                             log_every=50, stop_after=stop_after, stop_file=stop_file,
+                             show_progress=progress is not None)
     finally:
-        if pbar is not None:
-            pbar.close()
         scorer.eval()
-        for p in trained:
+        for p in params.values():
             p.requires_grad_(False)
-    summary = {"refit": True, "scenes": len(scenes), "candidates": int(n * k), "steps": steps,
-               "lr": tc.scorer_lr, "batch": scenes_per_step * k if train_encoder else tc.scorer_batch,
-               "seed": seed, "train_encoder": train_encoder, "pool_bce_before": before, "pool_bce_after": pool_loss()}
-    if train_encoder:
-        summary.update({"encoder_lr": encoder_lr, "scenes_per_step": scenes_per_step, "warmup": warmup})
-    return summary
+    return {"refit": True, "scenes": len(scenes), "candidates": int(n * k), **settings, "steps_done": done,
+            "pool_bce_before": before, "pool_bce_after": pool_loss(), "loss_log": log}

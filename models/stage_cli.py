@@ -105,7 +105,7 @@ def run_stage(args) -> int:
 
     from models.checkpoint import (CheckpointError, load_checkpoint, parse_random_init, random_init_model,
                                    save_overlay_checkpoint)
-    from models.train_state import TrainStateError, append_record, command_line, state_path
+    from models.train_state import append_record, command_line, state_path
     from scenes.io import SceneFileError
 
     torch.set_num_threads(args.threads)
@@ -135,17 +135,9 @@ def run_stage(args) -> int:
         return 2
     out = Path(args.out)
     state_file = state_path(out)
-    try:
-        if video:
-            result = _video(args, model, train, val, state_file)
-        else:
-            result = _autoencoder(args, model, train, val, state_file)
-    except TrainStateError as exc:
-        print(f"awam train: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; resume point {state_file}: run the same command to continue", file=sys.stderr)
-        return 130
+    result, code = run_resumable(state_file, _video if video else _autoencoder, args, model, train, val, state_file)
+    if code is not None:
+        return code
     train_cfg, log, metrics, keys, done = result
     base = _overlay_base(args.init) if args.init else base
     path = save_overlay_checkpoint(model, base, keys, out)
@@ -168,6 +160,23 @@ def run_stage(args) -> int:
               f"{state_file}: remove {stop_file_path(out)} if present and run the same command without "
               f"--stop-after (or with a larger one) to continue")
     return 0
+
+
+def run_resumable(resume_point, fn, /, *args, **kwargs):
+    """(fn(*args, **kwargs), None), or (None, exit code) when the run was refused
+    (models.train_state.TrainStateError: 2, the reason on stderr) or interrupted by Ctrl-C (130; the message
+    names `resume_point`, the file to continue from). Every resumable stage of `awam train` runs its loop
+    through this."""
+    from models.train_state import TrainStateError
+
+    try:
+        return fn(*args, **kwargs), None
+    except TrainStateError as exc:
+        print(f"awam train: {exc}", file=sys.stderr)
+        return None, 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; resume point {resume_point}: run the same command to continue", file=sys.stderr)
+        return None, 130
 
 
 def stop_file_path(out) -> Path:

@@ -102,10 +102,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
     parser.add_argument("--save-every", type=int, default=50, metavar="N",
-                        help="heads / grpo / autoencoder / video / lora: write the resume point <out>.state.pt every N "
+                        help="heads / grpo / scorer / autoencoder / video / lora: write the resume point <out>.state.pt every N "
                              "steps (default: 50)")
     parser.add_argument("--stop-after", type=int, default=None, metavar="N",
-                        help="heads / grpo / autoencoder / video / lora: stop after N total steps (resume later with the "
+                        help="heads / grpo / scorer / autoencoder / video / lora: stop after N total steps (resume later with the "
                              "same command)")
     parser.add_argument("--video-weight", type=float, default=None, metavar="W",
                         help="--stage lora: weight of the video TI2V loss (default: LoraStageConfig.video_weight, 0.1)")
@@ -351,18 +351,34 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
     with every tensor --init carried plus the ones the refit moved (scorer.traj_mlp.* / scorer.heads.*, and
     scorer.encoder.* with --train-scorer-encoder) and the record."""
     import dataclasses
+    import hashlib
     import time
 
-    from models.checkpoint import save_overlay_checkpoint
+    from models.checkpoint import save_overlay_checkpoint, state_dict_sha256
     from models.scorer_fit import image_features, refit_scorer, scorer_images
+    from models.stage_cli import run_resumable, stop_file_path
+    from models.train_state import state_path
     from models.train import DEFAULT_BASE, format_metrics, validate
     from scenes.progress import progress
 
     if args.final_scorer_steps < 1:
         print("awam train: --stage scorer needs --final-scorer-steps >= 1", file=sys.stderr)
         return 2
-    refit = refit_scorer(model, train_scenes[:args.head_sample_scenes], args.final_scorer_steps, args.seed, progress,
-                         train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr)
+    scenes = train_scenes[:args.head_sample_scenes]
+    start_state = model.state_dict()  # a resume point belongs to these starting weights and scenes
+    ids = hashlib.sha256("\n".join(s.scene_id for s in scenes).encode()).hexdigest()
+    refit, code = run_resumable(
+        state_path(args.out), refit_scorer, model, scenes, args.final_scorer_steps, args.seed, progress,
+        train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr, state_file=state_path(args.out),
+        save_every=args.save_every, stop_after=args.stop_after, stop_file=stop_file_path(args.out),
+        resume_key=f"start {state_dict_sha256(start_state, set(start_state))}|scenes {ids}")
+    if code is not None:
+        return code
+    if refit["steps_done"] < args.final_scorer_steps:
+        print(f"stopped after step {refit['steps_done']}; resume point {state_path(args.out)}: run the same command "
+              f"again (without --stop-after, or with a larger one; remove {stop_file_path(args.out)} if present) "
+              "to continue; no checkpoint written yet")
+        return 0
     keys = set(init_keys) | {k for k in model.state_dict() if k.startswith(("scorer.traj_mlp.", "scorer.heads."))}
     if args.train_scorer_encoder:
         val_feats = dataclasses.replace(val_feats, scorer_feature=image_features(model.scorer, scorer_images(model, val_scenes)))

@@ -138,7 +138,7 @@ def run_loop(*, stage: str, config: dict, steps: int, params: dict, optimizer, l
     """The one training loop of the pre-training stages, resumable at any multiple of save_every.
 
     params: {name: Parameter} of the trainable tensors (saved in the resume point); lr_fn(step) -> lr (times
-    a param group's "lr_scale" where it has one);
+    a param group's "lr_scale" where it has one), or a list of one lr per param group;
     loss_fn(step, rng, generator) -> (loss tensor, info dict) draws its batch with the numpy `rng` and its
     noise with the torch `generator` only, so (seed, resume point) fixes every draw. A resume point at
     `state_file` with this stage and config is continued; stop_after ends this call after that many total
@@ -168,8 +168,13 @@ def run_loop(*, stage: str, config: dict, steps: int, params: dict, optimizer, l
                 end = step
                 break
             lr = lr_fn(step)
-            for group in optimizer.param_groups:  # a group's optional "lr_scale" scales its lr
-                group["lr"] = lr * group.get("lr_scale", 1.0)
+            if isinstance(lr, (list, tuple)):  # one lr per group
+                for group, group_lr in zip(optimizer.param_groups, lr, strict=True):
+                    group["lr"] = group_lr
+                lr = lr[0]
+            else:
+                for group in optimizer.param_groups:  # a group's optional "lr_scale" scales its lr
+                    group["lr"] = lr * group.get("lr_scale", 1.0)
             optimizer.zero_grad(set_to_none=True)
             loss, info = loss_fn(step, rng, generator)
             loss.backward()

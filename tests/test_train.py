@@ -306,7 +306,8 @@ def test_scorer_stage_refits_only_the_scorer_trajectory_part(tmp_path):
 def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
     """--train-scorer-encoder: scorer.encoder.* moves too (and only the scorer moves); the val table is
     computed on the trained ViT's image features, not on the stale ones of --init (its per-exit mean Q is
-    what the written checkpoint gives on a fresh feature pass); the flag is refused outside --stage scorer."""
+    what the written checkpoint gives on a fresh feature pass); a stopped run resumes bit for bit; the flag
+    is refused outside --stage scorer."""
     from models.train import validate
 
     init = default_checkpoint_path()
@@ -332,6 +333,22 @@ def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
     fresh = validate(model, scene_features(model, val), val)
     for name, row in record["val_metrics"]["per_exit"].items():
         assert row["q_mean"] == pytest.approx(fresh["per_exit"][name]["q_mean"], abs=1e-6), name
+
+    # resumable: stopped after 5 of 12 steps nothing is written but the resume point; the same command
+    # then finishes with the uninterrupted run's tensors bit for bit; another --encoder-lr is refused
+    part = tmp_path / "p.safetensors"
+    stopped = subprocess.run(cmd + ["--init", str(init), "--out", str(part), "--stop-after", "5", "--save-every", "5"],
+                             capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert stopped.returncode == 0 and "stopped after step 5" in stopped.stdout, stopped.stderr[-2000:]
+    assert not part.exists() and (tmp_path / "p.safetensors.state.pt").is_file()
+    refused = subprocess.run([a if a != "1e-3" else "2e-3" for a in cmd] + ["--init", str(init), "--out", str(part)],
+                             capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert refused.returncode == 2 and "encoder_lr" in refused.stderr and not part.exists()
+    resumed = subprocess.run(cmd + ["--init", str(init), "--out", str(part)], capture_output=True, text=True, cwd=ROOT,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    again = load_file(str(part))
+    assert set(again) == set(after) and all(torch.equal(again[k], after[k]) for k in after)
 
     wrong = subprocess.run([sys.executable, "-m", "awam", "train", "--stage", "grpo", "--train-scorer-encoder",
                             "--init", str(init), "--scenes", str(FIXTURES), "--val", str(FIXTURES),
