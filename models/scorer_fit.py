@@ -13,7 +13,8 @@ Two modes:
   reachable here). A step draws `scenes_per_step` scenes and scores every candidate of each on the ViT
   feature of that scene's scorer image (runtime.preprocess, as the runtime builds it), so one image
   forward serves 11 + E rows. The encoder has its own learning rate (`encoder_lr`), linearly warmed up over
-  the first `warmup` steps, since a ViT from scratch is the part that diverges first.
+  the first `warmup` steps (the trajectory part starts at its full lr).
+Resumable in both modes (`refit_scorer`'s state_file).
 """
 from __future__ import annotations
 
