@@ -97,10 +97,9 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
 
     params = {f"scorer.{name}": p for name, p in scorer.named_parameters()
               if train_encoder or not name.startswith("encoder.")}
-    head_params = [p for name, p in scorer.named_parameters() if not name.startswith("encoder.")]
-    groups = [{"params": head_params}]
-    if train_encoder:
-        groups.append({"params": list(scorer.encoder.parameters())})
+    vit = [p for name, p in params.items() if name.startswith("scorer.encoder.")]
+    trajectory_part = [p for name, p in params.items() if not name.startswith("scorer.encoder.")]
+    groups = [{"params": trajectory_part}] + ([{"params": vit}] if vit else [])  # lr_fn's order
     optimizer = torch.optim.AdamW(groups, lr=tc.scorer_lr, weight_decay=tc.weight_decay)
 
     def lr_fn(step: int) -> list[float]:

@@ -183,7 +183,6 @@ def run(args) -> int:
         return run_lora_stage(args)
     import dataclasses
     import datetime
-    import hashlib
     import time
 
     import torch
@@ -264,16 +263,13 @@ def run(args) -> int:
         return 0
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
-    from models.checkpoint import state_dict_sha256
     from models.stage_cli import stop_file_path
     from models.train import TrainingPaused
     from models.train_state import TrainStateError, state_path
 
-    start_state = model.state_dict()  # a resume point belongs to these starting weights, features and scenes
-    ids = hashlib.sha256("\n".join(s.scene_id for s in train_scenes).encode()).hexdigest()
     resume = {"state_file": state_path(args.out), "save_every": args.save_every, "stop_after": args.stop_after,
               "stop_file": stop_file_path(args.out), "on_phase": lambda m: print(m, flush=True),
-              "resume_key": f"{feature_base}|start {state_dict_sha256(start_state, set(start_state))}|scenes {ids}"}
+              "resume_key": f"{feature_base}|{start_identity(model, train_scenes)}"}
     try:
         if args.stage == "grpo":
             from models.grpo import GRPOConfig, train_grpo
@@ -345,16 +341,26 @@ def run(args) -> int:
     return 0
 
 
+def start_identity(model, scenes) -> str:
+    """What a resume point belongs to: the sha256 of every starting tensor and of the ordered scene ids."""
+    import hashlib
+
+    from models.checkpoint import state_dict_sha256
+
+    state = model.state_dict()
+    ids = hashlib.sha256("\n".join(s.scene_id for s in scenes).encode()).hexdigest()
+    return f"start {state_dict_sha256(state, set(state))}|scenes {ids}"
+
+
 def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
     """--stage scorer: models.scorer_fit.refit_scorer on the first --head-sample-scenes training scenes, then
     the val table (with the val scenes' image features recomputed when the ViT trained); writes an overlay
     with every tensor --init carried plus the ones the refit moved (scorer.traj_mlp.* / scorer.heads.*, and
     scorer.encoder.* with --train-scorer-encoder) and the record."""
     import dataclasses
-    import hashlib
     import time
 
-    from models.checkpoint import save_overlay_checkpoint, state_dict_sha256
+    from models.checkpoint import save_overlay_checkpoint
     from models.scorer_fit import image_features, refit_scorer, scorer_images
     from models.stage_cli import run_resumable, stop_file_path
     from models.train_state import state_path
@@ -365,13 +371,11 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
         print("awam train: --stage scorer needs --final-scorer-steps >= 1", file=sys.stderr)
         return 2
     scenes = train_scenes[:args.head_sample_scenes]
-    start_state = model.state_dict()  # a resume point belongs to these starting weights and scenes
-    ids = hashlib.sha256("\n".join(s.scene_id for s in scenes).encode()).hexdigest()
     refit, code = run_resumable(
         state_path(args.out), refit_scorer, model, scenes, args.final_scorer_steps, args.seed, progress,
         train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr, state_file=state_path(args.out),
         save_every=args.save_every, stop_after=args.stop_after, stop_file=stop_file_path(args.out),
-        resume_key=f"start {state_dict_sha256(start_state, set(start_state))}|scenes {ids}")
+        resume_key=start_identity(model, scenes))
     if code is not None:
         return code
     if refit["steps_done"] < args.final_scorer_steps:
