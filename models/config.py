@@ -121,7 +121,10 @@ class HeadConfig:
     "cv-residual": the poses minus the constant-velocity extrapolation of the current velocity
     (vx t_k, vy t_k, 0) with t_k = k * pose_interval_s and (vx, vy) = ego_status[4:6], normalised by
     residual_min / residual_range: at highway speeds the residual spans a third of the absolute range, so
-    the same eps error costs a third of the metres."""
+    the same eps error costs a third of the metres.
+    "ego-mlp-residual": the poses minus the plan of the head's own ego-status MLP (`ego_prior`, the network of
+    models/ego_mlp.py, trained alone on the same scenes and frozen), normalised by prior_residual_min /
+    prior_residual_range: the DiT corrects the ego-state plan within that box and cannot leave it."""
     prediction: str = "eps"
     """What the DiT outputs: "eps", the noise (ReCogDrive, DDPM), or "sample", the clean normalised target
     x0 (diffusers' prediction_type "sample"); the sampler turns either into eps for the same DDIM update."""
@@ -130,6 +133,12 @@ class HeadConfig:
     residual_range: tuple[float, float, float] = (60.0, 50.0, 3.6)
     """The residual box covers every expert of the 3,000 seed-0 training scenes (scenes/): residual x
     -38.1 ... 14.0 m (hard braking from 26 m/s reaches -38), y -20.6 ... 23.0 m, heading +-1.68 rad."""
+    prior_hidden: int = 512
+    """Hidden width of the ego prior (target "ego-mlp-residual"); the ego-status MLP baseline's width."""
+    prior_residual_min: tuple[float, float, float] = (-8.4, -5.0, -0.36)
+    prior_residual_range: tuple[float, float, float] = (12.0, 10.0, 0.72)
+    """The box of the correction to the ego prior's plan (target "ego-mlp-residual"): x -8.4 ... 3.6 m,
+    y +-5 m, heading +-0.36 rad, a fifth of the constant-velocity residual box on each axis."""
     plan_fit: str = "none"
     """What the sampler does with the denoised plan. "none": returns it (ReCogDrive). "kinematic-cubic": returns
     its least-squares fit by x(t), y(t) = v t + c2 t^2 + c3 t^3 with (vx, vy) = ego_status[4:6] the current
@@ -152,8 +161,11 @@ class HeadConfig:
             raise ValueError(f"head.plan_fit must be one of {PLAN_FITS}, got {self.plan_fit!r}")
         if self.prediction not in HEAD_PREDICTIONS:
             raise ValueError(f"head.prediction must be one of {HEAD_PREDICTIONS}, got {self.prediction!r}")
-        if min(self.norm_range) <= 0 or min(self.residual_range) <= 0 or self.pose_interval_s <= 0:
-            raise ValueError("head.norm_range, head.residual_range and head.pose_interval_s must be positive")
+        if min(self.norm_range + self.residual_range + self.prior_residual_range) <= 0 or self.pose_interval_s <= 0:
+            raise ValueError("head.norm_range, head.residual_range, head.prior_residual_range and "
+                             "head.pose_interval_s must be positive")
+        if self.prior_hidden < 1:
+            raise ValueError(f"head.prior_hidden must be positive, got {self.prior_hidden}")
         for name, n in (("ego_status_scale", self.ego_status_dim),
                         ("history_scale", self.history_frames * self.action_dim)):
             value = getattr(self, name)
@@ -162,13 +174,16 @@ class HeadConfig:
 
     @property
     def target_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """(min, range) of the normalised target: the residual box for "cv-residual", else the pose box."""
+        """(min, range) of the normalised target: the residual box for "cv-residual", the prior's correction
+        box for "ego-mlp-residual", else the pose box."""
         if self.target == "cv-residual":
             return self.residual_min, self.residual_range
+        if self.target == "ego-mlp-residual":
+            return self.prior_residual_min, self.prior_residual_range
         return self.norm_min, self.norm_range
 
 
-HEAD_TARGETS = ("absolute", "cv-residual")
+HEAD_TARGETS = ("absolute", "cv-residual", "ego-mlp-residual")
 HEAD_PREDICTIONS = ("eps", "sample")
 PLAN_FITS = ("none", "kinematic-cubic")
 

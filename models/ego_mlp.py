@@ -86,6 +86,16 @@ def ego_inputs(scenes) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 
 @torch.no_grad()
+def install_prior(model, mlp: EgoStatusMLP) -> int:
+    """Copy the trained baseline into the ego prior (`heads.N.ego_prior.*`) of every head of target
+    "ego-mlp-residual"; returns how many heads received it (0 for other targets)."""
+    heads = [h for h in model.heads if h.cfg.target == "ego-mlp-residual"]
+    for head in heads:
+        head.ego_prior.load_state_dict(mlp.state_dict())
+    return len(heads)
+
+
+@torch.no_grad()
 def predict(model: EgoStatusMLP, scenes) -> np.ndarray:
     ego, hist, _ = ego_inputs(scenes)
     return model(ego, hist).numpy().astype(np.float32)

@@ -31,7 +31,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from models.head import DDIMStep, TrajectoryHead, ddim_steps, ddim_update
+from models.head import EGO_PRIOR, DDIMStep, TrajectoryHead, ddim_steps, ddim_update
+
+FROZEN_HEAD_PARTS = ("proj.", EGO_PRIOR)
+"""Head parameters RL leaves as they are: the feature projection and the ego prior."""
 
 REWARD_WEIGHTS = {"ep": 10.0, "ttc": 5.0, "comf": 2.0, "ddc": 0.0}
 """RL reward weights (paper appendix; ReCogDrive `PDMScorerConfig(progress_weight=10, ttc_weight=5,
@@ -115,10 +118,11 @@ def step_weights(k: int, gamma: float) -> torch.Tensor:
     return torch.tensor([gamma ** (k - 1 - i) for i in range(k)], dtype=torch.float32)
 
 
-def to_trajectory(head: TrajectoryHead, chain: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+def to_trajectory(head: TrajectoryHead, chain: torch.Tensor, ego_status: torch.Tensor,
+                  history: torch.Tensor) -> torch.Tensor:
     """Metres/radians [B, T, A] of the chains' last states, as `TrajectoryHead.sample` returns them (ego_status
-    [B, 8] gives the head's prior and plan fit)."""
-    return head.plan(chain[:, -1], ego_status)
+    [B, 8] and history [B, 12] give the head's prior, ego_status its plan fit)."""
+    return head.plan(chain[:, -1], ego_status, history)
 
 
 def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history, score: Callable,
@@ -130,7 +134,7 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
     hg, eg, sg = rep(h), rep(ego_status), rep(history)
     with torch.no_grad():
         chain = sample_chain(head, hg, eg, sg, steps, gen)
-        trajs = to_trajectory(head, chain, eg).view(b, g, *chain.shape[2:])
+        trajs = to_trajectory(head, chain, eg, sg).view(b, g, *chain.shape[2:])
         rewards = torch.as_tensor(score(trajs.numpy()), dtype=torch.float32)
         adv = group_advantages(rewards).reshape(-1)
         ref_chain = sample_chain(ref, h, ego_status, history, steps, gen)
@@ -142,8 +146,8 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
 
 
 def actor_parameters(head: TrajectoryHead) -> list[torch.nn.Parameter]:
-    """The action DiT: every head parameter except the feature projection."""
-    return [p for n, p in head.named_parameters() if not n.startswith("proj.")]
+    """The action DiT: every head parameter except the feature projection and the frozen ego prior."""
+    return [p for n, p in head.named_parameters() if not n.startswith(FROZEN_HEAD_PARTS)]
 
 
 def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], None] | None = None,
@@ -173,7 +177,7 @@ def train_grpo(model, feats, scenes, gc: GRPOConfig, on_log: Callable[[dict], No
             params.append(p)
     opt = torch.optim.AdamW(params, lr=gc.lr, betas=gc.betas, weight_decay=gc.weight_decay)
     trained = {f"heads.{e}.{k}": p for e, head in enumerate(model.heads) for k, p in head.named_parameters()
-               if not k.startswith("proj.")}
+               if not k.startswith(FROZEN_HEAD_PARTS)}
     config = {**dataclasses.asdict(gc), "resume_key": resume_key, "scenes": len(scenes)}
     resume = load_state(Path(state_file), stage="grpo", config=config) if state_file else None
     start, log = 0, []

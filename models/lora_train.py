@@ -46,6 +46,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from models.head import EGO_PRIOR
 from models.scorer_fit import refit_scorer
 
 
@@ -131,7 +132,8 @@ def feature_std(model, data: LoraData, n: int) -> torch.Tensor:
 
 
 def trainable(model) -> dict:
-    return {n: p for n, p in model.named_parameters() if "lora_" in n or n.startswith("heads.")}
+    return {n: p for n, p in model.named_parameters()
+            if "lora_" in n or (n.startswith("heads.") and EGO_PRIOR not in n)}
 
 
 def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict, state_file=None,

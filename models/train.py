@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
+from models.head import EGO_PRIOR
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
 DEFAULT_BASE = "random-init:tiny:0"
@@ -417,7 +418,10 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
     rng = np.random.default_rng(tc.seed)
     freeze_base(model)
     model.train()
-    head_params = [p for p in model.heads.parameters()]
+    for name, p in model.heads.named_parameters():
+        if EGO_PRIOR in name:
+            p.requires_grad_(False)
+    head_params = [p for p in model.heads.parameters() if p.requires_grad]
     scorer_params = [p for n, p in model.scorer.named_parameters() if not n.startswith("encoder.")]
     opt_actor = torch.optim.AdamW(head_params, lr=tc.lr, weight_decay=tc.weight_decay)
     opt_scorer = torch.optim.AdamW(scorer_params, lr=tc.scorer_lr, weight_decay=tc.weight_decay)

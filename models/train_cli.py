@@ -261,6 +261,10 @@ def run(args) -> int:
         print(format_metrics(metrics))
         print(f"wrote {record_path}")
         return 0
+    if args.stage == "heads":
+        from models.ego_mlp import install_prior
+        if install_prior(model, ego_mlp):  # target "ego-mlp-residual": the baseline above is the heads' prior
+            print("ego prior: the ego-status MLP baseline trained above, frozen, in every head", flush=True)
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
     from models.stage_cli import stop_file_path

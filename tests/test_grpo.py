@@ -58,7 +58,7 @@ def test_a_grpo_step_updates_only_the_action_dits():
     log = train_grpo(model, feats, scenes, GRPOConfig(steps=2, scenes_per_step=2))
     assert len(log) == 2 and len(log[0]["reward"]) == len(model.cfg.exits)
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
-    assert changed and all(k.startswith("heads.") and ".proj." not in k for k in changed)
+    assert changed and all(k.startswith("heads.") and ".proj." not in k and ".ego_prior." not in k for k in changed)
     assert not any(p.requires_grad for p in model.parameters())
 
 
@@ -87,3 +87,37 @@ def test_grpo_resumed_from_its_state_gives_the_weights_of_an_uninterrupted_run(t
         assert torch.equal(a[name], b[name]), name
     with pytest.raises(TrainStateError, match="another config"):
         train_grpo(random_init_model("tiny", 0), feats, scenes, gc, state_file=state, resume_key="other")
+
+
+def test_imitation_and_rl_leave_the_ego_prior_of_target_ego_mlp_residual_as_installed():
+    """Heads of target "ego-mlp-residual" get the trained baseline as their prior (models.ego_mlp.install_prior);
+    the heads stage (models.train.train) and GRPO then move their action DiTs and never the prior."""
+    import dataclasses
+
+    from models.awam import AdaptiveWAM
+    from models.config import tiny
+    from models.ego_mlp import EgoMLPConfig, ego_inputs, install_prior, train_ego_mlp
+    from models.train import TrainConfig, train
+
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:2]]
+    cfg = tiny()
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target="ego-mlp-residual"))
+    torch.manual_seed(0)
+    model = AdaptiveWAM(cfg).eval()
+    baseline = train_ego_mlp(*ego_inputs(scenes), EgoMLPConfig(steps=5))
+    assert install_prior(model, baseline) == len(model.heads)
+    installed = {k: v.clone() for k, v in model.state_dict().items() if ".ego_prior." in k}
+    assert len(installed) == 6 * len(model.heads)
+    for k, v in installed.items():
+        assert torch.equal(v, baseline.state_dict()[k.split(".ego_prior.")[1]]), k
+    feats = scene_features(model, scenes)
+    dit = model.state_dict()["heads.0.model.final_layer.linear.weight"].clone()
+    train(model, feats, scenes, TrainConfig(steps=3, batch=4, head_sample_points=1, head_sample_scenes=1,
+                                            final_scorer_steps=1))
+    after_imitation = model.state_dict()["heads.0.model.final_layer.linear.weight"].clone()
+    train_grpo(model, feats, scenes, GRPOConfig(steps=2, scenes_per_step=2))
+    state = model.state_dict()
+    assert not torch.equal(after_imitation, dit)
+    assert not torch.equal(state["heads.0.model.final_layer.linear.weight"], after_imitation)
+    for k, v in installed.items():
+        assert torch.equal(state[k], v), k

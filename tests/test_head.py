@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -185,12 +186,12 @@ def test_training_loss_is_eps_mse_and_differentiable():
     t = torch.tensor([3, 71])
     loss = head.training_loss(h, ego, hist, target, t, n0)
     abar = head.alphas_cumprod[t][:, None, None]
-    x_t = abar.sqrt() * head.normalize(target, ego) + (1 - abar).sqrt() * n0
+    x_t = abar.sqrt() * head.normalize(target, ego, hist) + (1 - abar).sqrt() * n0
     eps = head.denoise_step(x_t, t, head.encode_scene(h), ego, hist)
     assert loss.item() == pytest.approx(((eps - n0) ** 2).mean().item(), rel=1e-6)
     loss.backward()
     assert head.proj.weight.grad is not None and torch.isfinite(head.proj.weight.grad).all()
-    np.testing.assert_allclose(head.denormalize(head.normalize(target, ego), ego).detach().numpy(), target.numpy(),
+    np.testing.assert_allclose(head.denormalize(head.normalize(target, ego, hist), ego, hist).detach().numpy(), target.numpy(),
                                atol=1e-5)
 
 
@@ -199,18 +200,43 @@ def test_cv_residual_target_subtracts_the_constant_velocity_poses():
     is exactly the constant-velocity extrapolation maps to the residual box's image of 0."""
     cfg = dataclasses.replace(_head().cfg, target="cv-residual")
     head = TrajectoryHead(tiny().backbone.dim, cfg)
-    ego = torch.zeros(2, 8)
+    ego, hist = torch.zeros(2, 8), torch.zeros(2, 12)
     ego[:, 4:6] = torch.tensor([[20.0, 0.5], [3.0, -1.0]])
     t = torch.arange(1, 9, dtype=torch.float32) * 0.5
     cv = torch.stack([ego[:, None, 4] * t, ego[:, None, 5] * t, torch.zeros(2, 8)], dim=-1)
-    torch.testing.assert_close(head.prior(ego), cv)
+    torch.testing.assert_close(head.prior(ego, hist), cv)
     lo, rng = (torch.tensor(v) for v in cfg.target_box)
-    torch.testing.assert_close(head.normalize(cv, ego), (2 * (0 - lo) / rng - 1).expand(2, 8, 3))
+    torch.testing.assert_close(head.normalize(cv, ego, hist), (2 * (0 - lo) / rng - 1).expand(2, 8, 3))
     traj = cv + torch.randn(2, 8, 3)
-    torch.testing.assert_close(head.denormalize(head.normalize(traj, ego), ego), traj)
+    torch.testing.assert_close(head.denormalize(head.normalize(traj, ego, hist), ego, hist), traj)
     assert cfg.target_box == (cfg.residual_min, cfg.residual_range)
     with pytest.raises(ValueError, match="head.target"):
         dataclasses.replace(cfg, target="delta")
+
+
+def test_ego_mlp_residual_target_corrects_the_installed_baseline_within_its_box():
+    """target "ego-mlp-residual": the prior is the head's ego-status MLP (installed from a trained baseline by
+    models.ego_mlp.install_prior), the DiT's box is prior_residual_*, and a sampled plan never leaves the
+    prior's plan by more than that box (before the plan fit, which is off here)."""
+    from models.ego_mlp import EgoStatusMLP, install_prior
+
+    cfg = dataclasses.replace(_head().cfg, target="ego-mlp-residual", prediction="sample", plan_fit="none")
+    assert cfg.target_box == (cfg.prior_residual_min, cfg.prior_residual_range)
+    torch.manual_seed(3)
+    head = TrajectoryHead(tiny().backbone.dim, cfg)
+    baseline = EgoStatusMLP(cfg.prior_hidden)
+    assert install_prior(SimpleNamespace(heads=[head, _head()]), baseline) == 1  # the other head has no prior
+    h, ego, hist, n0, ns = _inputs()
+    with torch.no_grad():
+        prior = baseline(ego, hist)
+        torch.testing.assert_close(head.prior(ego, hist), prior)
+        traj = prior + torch.randn(2, 8, 3)
+        torch.testing.assert_close(head.denormalize(head.normalize(traj, ego, hist), ego, hist), traj)
+        plan = head.sample(h, ego, hist, 3 * n0, ns)
+    lo, rng = torch.tensor(cfg.prior_residual_min), torch.tensor(cfg.prior_residual_range)
+    correction = plan - prior
+    assert ((correction >= lo - 1e-4) & (correction <= lo + rng + 1e-4)).all()
+    assert not torch.allclose(plan, prior)
 
 
 def test_sample_prediction_is_turned_into_the_eps_of_the_same_ddim_update():
@@ -221,7 +247,7 @@ def test_sample_prediction_is_turned_into_the_eps_of_the_same_ddim_update():
     h, ego, hist, n0, _ = _inputs()
     target = torch.tensor([[2.0 * k, 0.1 * k, 0.01 * k] for k in range(1, 9)]).expand(2, 8, 3)
     t = torch.tensor([3, 71])
-    x0 = head.normalize(target, ego)
+    x0 = head.normalize(target, ego, hist)
     abar = head.alphas_cumprod[t][:, None, None]
     x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * n0
     torch.testing.assert_close(head.as_eps(x_t, x0, t), n0, atol=1e-5, rtol=1e-5)
@@ -318,3 +344,34 @@ def test_kinematic_cubic_plan_fit_keeps_kinematic_plans_and_removes_jitter():
         torch.testing.assert_close(head.sample(h, ego, hist, n0, ns), head.fit_plan(plain.sample(h, ego, hist, n0, ns), ego))
     with pytest.raises(ValueError, match="head.plan_fit"):
         dataclasses.replace(tiny().head, plan_fit="spline")
+
+
+def test_an_ego_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path):
+    """target "ego-mlp-residual" keeps the bundle's head contract: the prior is computed inside the head graph
+    (export.graphs.HeadGraph, the same inputs and output), and onnxruntime's plan equals PyTorch's."""
+    import onnxruntime as ort
+
+    from export.graphs import HeadGraph
+    from export.onnx_export import export_graph
+    from models.awam import AdaptiveWAM
+    from models.ego_mlp import EgoStatusMLP, install_prior
+
+    cfg = tiny()
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target="ego-mlp-residual"))
+    torch.manual_seed(0)
+    model = AdaptiveWAM(cfg).eval()
+    install_prior(model, EgoStatusMLP(cfg.head.prior_hidden))
+    graph = HeadGraph(model, cfg.exits[-1]).eval()
+    g = torch.Generator().manual_seed(5)
+    inputs = {"hidden": torch.randn(1, 96, cfg.backbone.dim, generator=g),
+              "ego_status": torch.tensor([[0.0, 1.0, 0.0, 0.0, 24.0, 0.3, -0.5, 0.1]]),
+              "history": torch.tensor([[-6.0 * (3 - k) if j == 0 else 0.0 for k in range(4) for j in range(3)]]),
+              "noise_init": torch.randn(1, 8, 3, generator=g),
+              "noise_steps": torch.randn(1, len(cfg.head.ddim_timesteps), 8, 3, generator=g)}
+    with torch.no_grad():
+        ours = graph(*inputs.values())
+    export_graph(graph, inputs, ["trajectory"], tmp_path / "head.onnx")
+    session = ort.InferenceSession(str(tmp_path / "head.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == list(inputs)
+    (theirs,) = session.run(None, {k: v.numpy() for k, v in inputs.items()})
+    np.testing.assert_allclose(theirs, ours.numpy(), rtol=0, atol=2e-4)
