@@ -40,27 +40,32 @@ class EgoMLPConfig:
 
 
 class EgoStatusMLP(nn.Module):
-    """ego_status [B, 8], history [B, 12] -> trajectory [B, 8, 3] (metres / radians)."""
+    """ego_status [B, 8], history [B, 12] (and `extra` [B, extra] already-scaled inputs, the feature probe's
+    scene features; 0 for the baseline) -> trajectory [B, 8, 3] (metres / radians)."""
 
-    def __init__(self, hidden: int = 512):
+    def __init__(self, hidden: int = 512, extra: int = 0):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(20, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        self.net = nn.Sequential(nn.Linear(20 + extra, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 24))
         self.register_buffer("in_scale", torch.tensor(INPUT_SCALE, dtype=torch.float32), persistent=False)
         self.register_buffer("out_scale", torch.tensor(TARGET_SCALE, dtype=torch.float32), persistent=False)
 
-    def forward(self, ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+    def forward(self, ego_status: torch.Tensor, history: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         x = torch.cat([ego_status, history], dim=-1) / self.in_scale
+        if extra is not None:
+            x = torch.cat([x, extra], dim=-1)
         return self.net(x).view(-1, 8, 3) * self.out_scale
 
 
 def train_ego_mlp(ego_status: torch.Tensor, history: torch.Tensor, expert: torch.Tensor,
-                  cfg: EgoMLPConfig) -> EgoStatusMLP:
-    """L1 on the scaled poses, AdamW with cosine decay; deterministic per cfg.seed on one thread."""
+                  cfg: EgoMLPConfig, extra: torch.Tensor | None = None, extra_noise: float = 0.0) -> EgoStatusMLP:
+    """L1 on the scaled poses, AdamW with cosine decay; deterministic per cfg.seed on one thread. `extra`
+    [N, F]: more inputs per scene (models.feature_probe), with Gaussian noise of std `extra_noise` added in
+    training, drawn from the same generator after each batch's indices."""
     gen = torch.Generator().manual_seed(cfg.seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        model = EgoStatusMLP(cfg.hidden)
+        model = EgoStatusMLP(cfg.hidden, 0 if extra is None else extra.shape[1])
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scale = model.out_scale
     n = len(expert)
@@ -68,7 +73,12 @@ def train_ego_mlp(ego_status: torch.Tensor, history: torch.Tensor, expert: torch
         for group in opt.param_groups:
             group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
         idx = torch.randint(0, n, (min(cfg.batch, n),), generator=gen)
-        loss = F.l1_loss(model(ego_status[idx], history[idx]) / scale, expert[idx] / scale)
+        more = None
+        if extra is not None:
+            more = extra[idx]
+            if extra_noise:
+                more = more + extra_noise * torch.randn(more.shape, generator=gen)
+        loss = F.l1_loss(model(ego_status[idx], history[idx], more) / scale, expert[idx] / scale)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

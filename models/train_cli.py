@@ -46,7 +46,7 @@ LoRA adaptation (resumable), from the default model or a heads-stage checkpoint:
       --val /tmp/awam_val --out /tmp/l.safetensors --steps 500 --batch 16
 """
 
-STAGES = ("heads", "grpo", "ego-mlp", "eval", "scorer", "autoencoder", "video", "lora")
+STAGES = ("heads", "grpo", "ego-mlp", "eval", "scorer", "probe", "autoencoder", "video", "lora")
 WORLD_MODEL_STAGES = ("autoencoder", "video")  # models/stage_cli.py
 
 
@@ -56,7 +56,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", choices=STAGES, default="heads",
                         help="heads: imitation (default); grpo: planner-only RL from --init; ego-mlp: the baseline; "
                              "eval: validate --init, write the record only; scorer: refit the scorer's trajectory "
-                             "part of --init on its own heads' plans (after a head or plan-fit change); autoencoder / video: world-model "
+                             "part of --init on its own heads' plans (after a head or plan-fit change); probe: do "
+                             "--init's exit features tell the ego-status MLP more than the ego state (val ADE per "
+                             "exit, models/feature_probe.py; writes the record only); autoencoder / video: world-model "
                              "pre-training (models/stage_cli.py); lora: LoRA on the backbone with the heads and the "
                              "video loss from --init (models/lora_train.py)")
     parser.add_argument("--init", metavar="CKPT", default=None,
@@ -92,7 +94,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="scorer with --train-scorer-encoder: the ViT's peak learning rate (default: 3e-4)")
     parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
                         help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
-                             "(default: TrainConfig.feature_noise)")
+                             "(default: TrainConfig.feature_noise); --stage probe: std of the noise on the standardised "
+                             "pooled features (default 1.0)")
     parser.add_argument("--ema-decay", type=float, default=None, metavar="D",
                         help="heads: keep an exponential moving average of the head weights with decay D per step "
                              "and write it (default: TrainConfig.ema_decay; 0: the last weights)")
@@ -267,6 +270,8 @@ def run(args) -> int:
             print("ego prior: the ego-status MLP baseline trained above, frozen, in every head", flush=True)
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
+    if args.stage == "probe":
+        return _run_probe(args, model, train_feats, val_feats, ego_cfg, start)
     from models.stage_cli import stop_file_path
     from models.train import TrainingPaused
     from models.train_state import TrainStateError, state_path
@@ -404,6 +409,32 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
     print(f"\nscorer pool BCE {refit['pool_bce_before']} -> {refit['pool_bce_after']} ({refit['candidates']} candidates, "
           f"{refit['steps']} steps); {record['seconds']:.0f} s")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {record_path}")
+    return 0
+
+
+def _run_probe(args, model, train_feats, val_feats, ego_cfg, start) -> int:
+    """--stage probe: models.feature_probe.probe_exits with --feature-noise (default 1.0); writes the record."""
+    import dataclasses
+    import time
+
+    from models.feature_probe import probe_exits
+    from scenes.progress import progress
+
+    noise = 1.0 if args.feature_noise is None else args.feature_noise
+    table = probe_exits(train_feats, val_feats, model.cfg.exits, ego_cfg, noise, progress)
+    record = {"stage": "probe", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
+              "ego_mlp_config": dataclasses.asdict(ego_cfg), "feature_noise": noise,
+              "train_scenes": {"dir": str(args.scenes), "count": len(train_feats)},
+              "val_scenes": {"dir": str(args.val), "count": len(val_feats), "from": args.val_from},
+              "ade_m": table, "seconds": round(time.perf_counter() - start, 1)}
+    record_path = Path(args.record) if args.record else Path(args.out).with_suffix(".json")
+    record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+    base = table["ego_only"]["val_ade_m"]
+    print(f"{'inputs':<28}{'train ADE m':>12}{'val ADE m':>11}{'vs ego only':>13}")
+    for name, row in table.items():
+        label = "ego state alone" if name == "ego_only" else f"ego state + {name} tokens"
+        print(f"{label:<28}{row['train_ade_m']:>12.3f}{row['val_ade_m']:>11.3f}{row['val_ade_m'] - base:>+13.3f}")
+    print(f"wrote {record_path}")
     return 0
 
 

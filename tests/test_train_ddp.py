@@ -11,24 +11,14 @@ import pytest
 from safetensors.torch import load_file
 
 from models.checkpoint import random_init_model
+from tests.scene_dirs import fixture_split
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT / "scenes" / "fixtures"
-
-
-def _split(tmp_path: Path) -> tuple[Path, Path]:
-    scenes = sorted(FIXTURES.glob("*.npz"))
-    train, val = tmp_path / "train", tmp_path / "val"
-    for directory, files in ((train, scenes[:6]), (val, scenes[20:22])):
-        directory.mkdir()
-        for f in files:
-            (directory / f.name).symlink_to(f)
-    return train, val
 
 
 @pytest.mark.slow
 def test_two_torchrun_processes_give_the_weights_of_one_process_on_the_combined_batch(tmp_path):
-    train, val = _split(tmp_path)
+    train, val = fixture_split(tmp_path)
     common = ["-m", "awam", "train", "--scenes", str(train), "--val", str(val), "--steps", "4", "--batch", "8",
               "--head-sample-points", "1", "--head-sample-scenes", "2", "--final-scorer-steps", "2",
               "--ego-mlp-steps", "5", "--threads", "1"]
