@@ -37,8 +37,7 @@ def probe(train: SceneFeatures, val: SceneFeatures, train_extra: torch.Tensor | 
     if train_extra is not None:
         mean, std = train_extra.mean(0), train_extra.std(0) + 1e-6
         train_extra, val_extra = (train_extra - mean) / std, (val_extra - mean) / std
-    model = train_ego_mlp(train.ego_status, train.history, train.expert, cfg, train_extra,
-                          noise if train_extra is not None else 0.0)
+    model = train_ego_mlp(train.ego_status, train.history, train.expert, cfg, train_extra, noise)
     return {"train_ade_m": _ades(model, train, train_extra), "val_ade_m": _ades(model, val, val_extra)}
 
 

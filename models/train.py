@@ -76,10 +76,11 @@ def trainable_keys(model: AdaptiveWAM) -> list[str]:
 
 
 def freeze_base(model: AdaptiveWAM) -> list[torch.nn.Parameter]:
-    """requires_grad only on the trainable tensors; returns those parameters."""
+    """requires_grad only on the trainable tensors, a head's frozen ego prior (EGO_PRIOR) excepted: it is
+    written with the heads but never updated. Returns those parameters."""
     params = []
     for name, p in model.named_parameters():
-        p.requires_grad_(name.startswith(TRAINABLE_PREFIXES))
+        p.requires_grad_(name.startswith(TRAINABLE_PREFIXES) and EGO_PRIOR not in name)
         if p.requires_grad:
             params.append(p)
     return params
@@ -418,9 +419,6 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
     rng = np.random.default_rng(tc.seed)
     freeze_base(model)
     model.train()
-    for name, p in model.heads.named_parameters():
-        if EGO_PRIOR in name:
-            p.requires_grad_(False)
     head_params = [p for p in model.heads.parameters() if p.requires_grad]
     scorer_params = [p for n, p in model.scorer.named_parameters() if not n.startswith("encoder.")]
     opt_actor = torch.optim.AdamW(head_params, lr=tc.lr, weight_decay=tc.weight_decay)
