@@ -271,7 +271,7 @@ def run(args) -> int:
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
     if args.stage == "probe":
-        return _run_probe(args, model, train_feats, val_feats, ego_cfg, start)
+        return _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, ego_cfg, start)
     from models.stage_cli import stop_file_path
     from models.train import TrainingPaused
     from models.train_state import TrainStateError, state_path
@@ -412,21 +412,29 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
     return 0
 
 
-def _run_probe(args, model, train_feats, val_feats, ego_cfg, start) -> int:
-    """--stage probe: models.feature_probe.probe_exits with --feature-noise (default 1.0); writes the record."""
+def _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, ego_cfg, start) -> int:
+    """--stage probe: models.feature_probe.probe_exits and probe_road_layout with --feature-noise (default
+    1.0); writes the record."""
     import dataclasses
     import time
 
-    from models.feature_probe import probe_exits
+    import numpy as np
+    import torch
+
+    from models.feature_probe import camera_tokens, probe_exits, probe_road_layout, road_layout
     from scenes.progress import progress
 
     noise = 1.0 if args.feature_noise is None else args.feature_noise
     table = probe_exits(train_feats, val_feats, model.cfg.exits, ego_cfg, noise, progress)
+    layouts = [torch.from_numpy(np.stack([road_layout(s) for s in scenes])) for scenes in (train_scenes, val_scenes)]
+    camera = [torch.from_numpy(np.stack([camera_tokens(s) for s in scenes])) for scenes in (train_scenes, val_scenes)]
+    layout = probe_road_layout(train_feats, val_feats, *layouts, model.cfg.exits, ego_cfg, noise, progress, camera)
     record = {"stage": "probe", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
               "ego_mlp_config": dataclasses.asdict(ego_cfg), "feature_noise": noise,
               "train_scenes": {"dir": str(args.scenes), "count": len(train_feats)},
               "val_scenes": {"dir": str(args.val), "count": len(val_feats), "from": args.val_from},
-              "ade_m": table, "seconds": round(time.perf_counter() - start, 1)}
+              "ade_m": table, "road_layout_oracle_ade_m": layout["oracle"],
+              "road_layout_readout": layout["readout"], "seconds": round(time.perf_counter() - start, 1)}
     record_path = Path(args.record) if args.record else Path(args.out).with_suffix(".json")
     record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     base = table["ego_only"]["val_ade_m"]
@@ -434,6 +442,13 @@ def _run_probe(args, model, train_feats, val_feats, ego_cfg, start) -> int:
     for name, row in table.items():
         label = "ego state alone" if name == "ego_only" else f"ego state + {name} tokens"
         print(f"{label:<28}{row['train_ade_m']:>12.3f}{row['val_ade_m']:>11.3f}{row['val_ade_m'] - base:>+13.3f}")
+    row = layout["oracle"]
+    print(f"{'ego state + true road layout':<28}{row['train_ade_m']:>12.3f}{row['val_ade_m']:>11.3f}"
+          f"{row['val_ade_m'] - base:>+13.3f}   (privileged: the bound a perfect road perception gives)")
+    print(f"\n{'road layout read out of':<28}{'train R^2':>12}{'val R^2':>11}   (linear, models.feature_probe.readout_r2)")
+    for name, r in layout["readout"].items():
+        label = "the camera image (32 x 16)" if name == "camera pixels" else f"{name} tokens"
+        print(f"{label:<28}{r['train_r2']:>12.2f}{r['val_r2']:>11.2f}")
     print(f"wrote {record_path}")
     return 0
 

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from models.ego_mlp import EgoMLPConfig
-from models.feature_probe import probe, probe_exits
+from models.feature_probe import (LAYOUT_LANES, LAYOUT_X_M, layout_offsets, probe, probe_exits,
+                                  readout_r2, road_layout)
 from models.train import SceneFeatures
 from tests.scene_dirs import fixture_split
 
@@ -51,6 +52,32 @@ def test_informative_features_lower_the_val_ade_and_noise_features_do_not():
     assert alone == table["ego_only"]  # the same draws: the ego-only arm does not depend on the features
 
 
+def test_road_layout_reads_the_lane_centrelines_nearest_the_ego_at_each_station():
+    from scenes.synthetic import straight_road_scene
+
+    scene = straight_road_scene(lanes=((0.0, 0.0), (4.0, 0.0), (-8.0, 0.0), (12.0, 0.0), (-16.0, 0.0), (20.0, 0.0)))
+    layout = road_layout(scene).reshape(len(LAYOUT_X_M), 2, LAYOUT_LANES)
+    for station in layout:  # straight lanes: the same at 0, 20 and 40 m; the 4 nearest of 6, nearest first
+        np.testing.assert_allclose(station[0], np.array([0.0, 4.0, -8.0, 12.0]) / 5.0)
+        np.testing.assert_array_equal(station[1], 1.0)
+    two = road_layout(straight_road_scene(lanes=((0.0, 0.0), (-4.0, 0.0)))).reshape(len(LAYOUT_X_M), 2, LAYOUT_LANES)
+    np.testing.assert_allclose(two[:, 0], np.tile([0.0, -0.8, 0.0, 0.0], (3, 1)))  # absent lanes: 0, flagged 0
+    np.testing.assert_array_equal(two[:, 1], np.tile([1.0, 1.0, 0.0, 0.0], (3, 1)))
+    assert layout_offsets(torch.from_numpy(road_layout(scene))[None]).shape == (1, 3 * LAYOUT_LANES)
+
+
+def test_readout_finds_a_target_one_token_carries_and_not_one_no_token_carries():
+    g = torch.Generator().manual_seed(0)
+    tokens = torch.randn(900, 6, 16, generator=g)
+    target = torch.randn(900, 2, generator=g)
+    tokens[:, 3, :2] += 4.0 * target  # one token position carries the target (R^2 at most 16 / 17)
+    carried = readout_r2(tokens[:600], tokens[600:], target[:600], target[600:])
+    assert carried["val_r2"] > 0.85, carried
+    unrelated = torch.randn(900, 2, generator=g)
+    missing = readout_r2(tokens[:600], tokens[600:], unrelated[:600], unrelated[600:])
+    assert missing["val_r2"] < 0.1 and missing["train_r2"] > missing["val_r2"], missing
+
+
 @pytest.mark.slow
 def test_probe_stage_writes_the_table_for_every_exit(tmp_path):
     train, val = fixture_split(tmp_path, n_train=4)
@@ -66,4 +93,7 @@ def test_probe_stage_writes_the_table_for_every_exit(tmp_path):
     assert set(record["ade_m"]) == {"ego_only"} | {f"exit {b}" for b in tiny().exits}
     assert record["feature_noise"] == 1.0 and record["train_scenes"]["count"] == 4
     assert all(np.isfinite(row["val_ade_m"]) for row in record["ade_m"].values())
-    assert "ego state + exit 30 tokens" in done.stdout
+    assert np.isfinite(record["road_layout_oracle_ade_m"]["val_ade_m"])
+    assert set(record["road_layout_readout"]) == {"camera pixels"} | {f"exit {b}" for b in tiny().exits}
+    assert all(set(r) == {"alpha", "train_r2", "val_r2"} for r in record["road_layout_readout"].values())
+    assert "ego state + exit 30 tokens" in done.stdout and "true road layout" in done.stdout
