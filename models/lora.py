@@ -135,7 +135,8 @@ def merge_lora(model):
 
 
 def lora_imitation_loss(model, batch: dict, gen: torch.Generator, video_loss: Callable | None = None,
-                        video_weight: float = 1.0, feature_noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                        video_weight: float = 1.0, feature_noise: torch.Tensor | None = None,
+                        layout_loss: Callable | None = None, layout_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """The joint actor loss of one batch with the backbone in the graph (LoRA trains through it):
     sum over exits of the heads' training_loss, plus video_weight * video_loss(model, state, hidden) when
     given.
@@ -160,6 +161,9 @@ def lora_imitation_loss(model, batch: dict, gen: torch.Generator, video_loss: Ca
     out = {"traj": traj, "exits": exits.detach(), "total": traj}
     if video_loss is not None:
         out["video"] = video_loss(model, state, hidden)
-        out["total"] = traj + video_weight * out["video"]
+        out["total"] = out["total"] + video_weight * out["video"]
+    if layout_loss is not None:
+        out["layout"] = layout_loss(hidden)
+        out["total"] = out["total"] + layout_weight * out["layout"]
     return out
 

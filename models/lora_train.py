@@ -16,7 +16,12 @@ One step on a batch of B training scenes:
 - video: models.video_train.ti2v_loss on the same scenes' latents (t = 0, 2, 4 s) with caption dropout,
   a second backbone pass through the same adapters (the paper shares one forward at the planning index;
   our planner feeds pure noise at t*, so that shared forward has no flow-matching target), weight
-  video_weight.
+  video_weight;
+- road layout (opt-in, layout_weight > 0; not the paper's): an auxiliary perception loss in the manner of
+  TransFuser's auxiliary BEV losses. A training-only `LayoutReadout` per exit predicts the scene's
+  `models.feature_probe.road_layout` from that exit's clean tokens; its MSE, averaged over exits, times
+  layout_weight, trains the adapters to keep the road geometry the probe finds the tokens lack. The
+  readouts are trained with the adapters and dropped at the end: the checkpoint and bundle are unchanged.
 The loop is models.train_state.run_loop: resumable from `<out>.state.pt` (same config, init file and
 scenes, else refused), --stop-after, the stop file `<out>.stop`, tqdm with loss and ETA, deterministic per
 seed on one thread (the LoRA dropout draws from the global torch RNG, which every step reseeds from the
@@ -72,7 +77,18 @@ class LoraStageConfig:
     feature_noise: float = 1.0
     """x each exit's feature std (the default heads were trained with 1.0)."""
     feature_std_scenes: int = 64
+    layout_weight: float = 0.0
+    """Weight of the auxiliary road-layout loss (0: off, the paper's recipe)."""
     seed: int = 0
+
+
+def stage_config_record(cfg: LoraStageConfig) -> dict:
+    """The config as a resume point and record hold it: without layout_weight while it is 0, so resume
+    points written before the auxiliary loss existed still continue."""
+    out = dataclasses.asdict(cfg)
+    if not out["layout_weight"]:
+        del out["layout_weight"]
+    return out
 
 
 def lora_stage_config(preset_name: str, **overrides) -> LoraStageConfig:
@@ -95,6 +111,8 @@ class LoraData:
     history: torch.Tensor
     expert: torch.Tensor
     video: object
+    layout: torch.Tensor
+    """[N, 24] models.feature_probe.road_layout of each scene (the auxiliary loss's target)."""
 
     def __len__(self) -> int:
         return self.expert.shape[0]
@@ -102,11 +120,12 @@ class LoraData:
     def batch(self, idx: torch.Tensor) -> dict:
         state = dataclasses.replace(self.state, tokens=self.state.tokens[idx], context=self.state.context[idx])
         return {"state": state, "ego_status": self.ego_status[idx], "history": self.history[idx],
-                "expert": self.expert[idx]}
+                "expert": self.expert[idx], "layout": self.layout[idx]}
 
 
 def lora_data(model, scenes, frames: np.ndarray, progress=None, chunk: int = 64) -> LoraData:
     """scenes (models.train.slim'd), frames uint8 [N, 3, H, W, 3] (models.video_train.video_frames)."""
+    from models.feature_probe import road_layout
     from models.train import batch_states, scene_prologues
     from models.video_train import caption_tokens, encode_scenes
 
@@ -119,7 +138,33 @@ def lora_data(model, scenes, frames: np.ndarray, progress=None, chunk: int = 64)
             rows[k] += part[k]
     video = encode_scenes(model, frames, np.stack([caption_tokens(model, s) for s in scenes]))
     return LoraData(state=batch_states(states), ego_status=torch.stack(rows["ego"]), history=torch.stack(rows["hist"]),
-                    expert=torch.stack(rows["expert"]), video=video)
+                    expert=torch.stack(rows["expert"]), video=video,
+                    layout=torch.from_numpy(np.stack([road_layout(s) for s in scenes])))
+
+
+LAYOUT_READOUT_CHANNELS = 8
+
+
+class LayoutReadout(torch.nn.Module):
+    """Training-only: exit tokens [B, L, D] -> road layout [B, T]: a per-token Linear(D, 8), then one
+    Linear over the L x 8 values (where a lane is in the image is kept)."""
+
+    def __init__(self, tokens: int, width: int, targets: int):
+        super().__init__()
+        self.token = torch.nn.Linear(width, LAYOUT_READOUT_CHANNELS)
+        self.out = torch.nn.Linear(tokens * LAYOUT_READOUT_CHANNELS, targets)
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.out(self.token(hidden).flatten(1))
+
+
+def layout_readouts(model, data: LoraData, seed: int) -> torch.nn.ModuleList:
+    """One LayoutReadout per exit, initialised under torch.manual_seed(seed) without touching the caller's
+    global RNG (the other draws of the stage are those of a run without them)."""
+    tokens, width = data.state.tokens.shape[1:]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return torch.nn.ModuleList(LayoutReadout(tokens, width, data.layout.shape[1]) for _ in model.heads)
 
 
 @torch.no_grad()
@@ -129,6 +174,15 @@ def feature_std(model, data: LoraData, n: int) -> torch.Tensor:
 
     hidden = exit_hidden_states(model, data.batch(torch.arange(min(n, len(data))))["state"])
     return torch.stack([h.std() for h in hidden])
+
+
+LAYOUT_READOUT_LR_SCALE = 10.0
+"""The readouts start untrained: their lr is lr x 10 (2e-3 at the default lr)."""
+
+
+def layout_loss(readouts, hidden: list[torch.Tensor], layout: torch.Tensor) -> torch.Tensor:
+    """Mean over exits of the MSE between readout e of exit e's tokens [B, L, D] and layout [B, T]."""
+    return torch.stack([torch.nn.functional.mse_loss(r(h), layout) for r, h in zip(readouts, hidden, strict=True)]).mean()
 
 
 def trainable(model) -> dict:
@@ -149,13 +203,17 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
 
     std = feature_std(model, data, cfg.feature_std_scenes) * cfg.feature_noise if cfg.feature_noise else None
     params = trainable(model)
+    readouts = layout_readouts(model, data, cfg.seed) if cfg.layout_weight else None
+    if readouts is not None:
+        params.update({f"layout_readout.{n}": p for n, p in readouts.named_parameters()})
     for p in model.parameters():
         p.requires_grad_(False)
     for p in params.values():
         p.requires_grad_(True)
     optimizer = torch.optim.AdamW(
         [{"params": [p for n, p in params.items() if "lora_" in n], "lr_scale": 1.0},
-         {"params": [p for n, p in params.items() if n.startswith("heads.")], "lr_scale": cfg.head_lr_scale}],
+         {"params": [p for n, p in params.items() if n.startswith("heads.")], "lr_scale": cfg.head_lr_scale}]
+        + ([{"params": list(readouts.parameters()), "lr_scale": LAYOUT_READOUT_LR_SCALE}] if readouts is not None else []),
         lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     def loss_fn(step, rng, generator):
@@ -166,10 +224,14 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
             return ti2v_loss(m, data.video.latents[idx], data.video.token_ids[idx], generator, m.cfg.noise,
                              cfg.caption_dropout)[0]
 
-        out = lora_imitation_loss(model, data.batch(idx), generator, video_loss if cfg.video_weight else None,
-                                  cfg.video_weight, std)
+        batch = data.batch(idx)
+        out = lora_imitation_loss(model, batch, generator, video_loss if cfg.video_weight else None,
+                                  cfg.video_weight, std,
+                                  layout_loss=(lambda hidden: layout_loss(readouts, hidden, batch["layout"]))
+                                  if readouts is not None else None, layout_weight=cfg.layout_weight)
         return out["total"], {"traj": float(out["traj"].detach()),
-                              "video": float(out["video"].detach()) if "video" in out else math.nan}
+                              "video": float(out["video"].detach()) if "video" in out else math.nan,
+                              "layout": float(out["layout"].detach()) if "layout" in out else math.nan}
 
     model.train()
     try:
@@ -241,7 +303,8 @@ def run_lora_stage(args) -> int:
         if not any(k.startswith("heads.") for k in init_keys) or not any(k.startswith("backbone.") for k in init_keys):
             raise ValueError(f"--init {args.init}: holds no trained world model and heads (backbone.*, heads.*)")
         cfg = lora_stage_config(model.cfg.name, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                                feature_noise=args.feature_noise, video_weight=args.video_weight)
+                                feature_noise=args.feature_noise, video_weight=args.video_weight,
+                                layout_weight=args.layout_weight)
         train, train_frames = load_scenes(args.scenes, args.max_scenes, 0, "train")
         val, val_frames = load_scenes(args.val, args.max_val, args.val_from, "val")
     except (SceneFileError, ValueError, CheckpointError) as exc:
@@ -255,7 +318,7 @@ def run_lora_stage(args) -> int:
     def summary(directory, scenes):
         return scene_summary(directory, [SimpleNamespace(scene_id=s.scene_id, split=s.split,
                                                          base_seed=int(s.meta.get("base_seed", -1))) for s in scenes])
-    run_config = {**dataclasses.asdict(cfg), "init_sha256": state_dict_sha256(model.state_dict()),
+    run_config = {**stage_config_record(cfg), "init_sha256": state_dict_sha256(model.state_dict()),
                   "train_scene_ids_sha256": hashlib.sha256(json.dumps([s.scene_id for s in train]).encode()).hexdigest()}
     val_video = encode_scenes(model, val_frames, np.stack([caption_tokens(model, s) for s in val]))
     video_before = validation_loss(model, val_video, model.cfg.noise)

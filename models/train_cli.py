@@ -110,6 +110,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-after", type=int, default=None, metavar="N",
                         help="heads / grpo / scorer / autoencoder / video / lora: stop after N total steps (resume later with the "
                              "same command)")
+    parser.add_argument("--layout-weight", type=float, default=None, metavar="W",
+                        help="--stage lora: weight of an auxiliary road-layout loss on every exit's tokens (not the "
+                             "paper's; default 0: off; docs/training.md)")
     parser.add_argument("--video-weight", type=float, default=None, metavar="W",
                         help="--stage lora: weight of the video TI2V loss (default: LoraStageConfig.video_weight, 0.1)")
     parser.add_argument("--decoder-only", action="store_true",
@@ -145,6 +148,8 @@ def _check(args) -> None:
         raise ValueError("--train-scorer-encoder belongs to --stage scorer")
     if args.video_weight is not None and not args.video_weight >= 0:
         raise ValueError(f"--video-weight must be >= 0, got {args.video_weight}")
+    if args.layout_weight is not None and not args.layout_weight >= 0:
+        raise ValueError(f"--layout-weight must be >= 0, got {args.layout_weight}")
     if args.feature_noise is not None and not args.feature_noise >= 0:
         raise ValueError(f"--feature-noise must be >= 0, got {args.feature_noise}")
     if args.ema_decay is not None and not 0 <= args.ema_decay < 1:

@@ -135,6 +135,41 @@ def test_resume_after_stop_gives_the_weights_of_an_uninterrupted_run(tmp_path):
         train_lora(*fresh(), cfg, run_config={"test": False}, state_file=tmp_path / "b.state.pt", show_progress=False)
 
 
+def test_the_auxiliary_layout_loss_moves_the_adapters_and_resumes_exactly(tmp_path):
+    from models.lora_train import lora_data, lora_stage_config, stage_config_record, train_lora, trainable
+    from models.train import slim
+    from models.video_train import video_frames
+    from scenes.io import load_scene, scene_paths
+
+    loaded = [load_scene(p) for p in scene_paths(FIXTURES)[:2]]
+    base = load_checkpoint(INIT)
+    data = lora_data(base, [slim(s) for s in loaded], np.stack([video_frames(s) for s in loaded]))
+    assert data.layout.shape == (2, 24)
+
+    def run(weight, state, stop_after=None):
+        cfg = lora_stage_config("tiny", steps=2, batch=2, lr=1e-2, layout_weight=weight)
+        model = copy.deepcopy(base)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            add_lora(model, cfg.rank, cfg.alpha, cfg.dropout)
+        log, done = train_lora(model, data, cfg, run_config=stage_config_record(cfg), state_file=tmp_path / state,
+                               stop_after=stop_after, show_progress=False)
+        return {k: v.clone() for k, v in trainable(model).items()}, log, done
+
+    plain, plain_log, _ = run(0.0, "plain.state.pt")
+    aux, aux_log, _ = run(1.0, "aux.state.pt")
+    assert np.isnan(plain_log[-1]["layout"]) and np.isfinite(aux_log[-1]["layout"]) and aux_log[-1]["layout"] > 0
+    moved = [k for k in aux if "lora_" in k and not torch.equal(aux[k], plain[k])]
+    assert moved, "the layout loss reached no adapter"
+    _, _, stopped = run(1.0, "resumed.state.pt", stop_after=1)
+    resumed, _, done = run(1.0, "resumed.state.pt")
+    assert (stopped, done) == (1, 2) and all(torch.equal(resumed[k], aux[k]) for k in aux)
+    assert "layout_readout.0.token.weight" in torch.load(tmp_path / "resumed.state.pt", weights_only=True)["model"]
+    # a run without the loss keeps the config its resume points had before the loss existed
+    assert "layout_weight" not in stage_config_record(lora_stage_config("tiny"))
+    assert stage_config_record(lora_stage_config("tiny", layout_weight=0.5))["layout_weight"] == 0.5
+
+
 # --------------------------------------------------------------------------------------------------------
 # awam verify --adapter, on the session's random-init:tiny:0 bundle: it is the merge of (W - delta, adapter)
 # --------------------------------------------------------------------------------------------------------
