@@ -19,7 +19,8 @@ One step on a batch of B training scenes:
   video_weight;
 - road layout (opt-in, layout_weight > 0; not the paper's): an auxiliary perception loss in the manner of
   TransFuser's auxiliary BEV losses. A training-only `LayoutReadout` per exit predicts the scene's
-  `models.feature_probe.road_layout` from that exit's clean tokens; its MSE, averaged over exits, times
+  `models.feature_probe.road_layout` (standardised by the training scenes) from that exit's clean tokens;
+  its MSE, averaged over exits, times
   layout_weight, trains the adapters to keep the road geometry the probe finds the tokens lack. The
   readouts are trained with the adapters and dropped at the end: the checkpoint and bundle are unchanged.
 The loop is models.train_state.run_loop: resumable from `<out>.state.pt` (same config, init file and
@@ -204,6 +205,7 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
     std = feature_std(model, data, cfg.feature_std_scenes) * cfg.feature_noise if cfg.feature_noise else None
     params = trainable(model)
     readouts = layout_readouts(model, data, cfg.seed) if cfg.layout_weight else None
+    layout_scale = (data.layout.mean(0), data.layout.std(0) + 1e-6)  # every entry weighs the same in the MSE
     if readouts is not None:
         params.update({f"layout_readout.{n}": p for n, p in readouts.named_parameters()})
     for p in model.parameters():
@@ -227,7 +229,8 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
         batch = data.batch(idx)
         out = lora_imitation_loss(model, batch, generator, video_loss if cfg.video_weight else None,
                                   cfg.video_weight, std,
-                                  layout_loss=(lambda hidden: layout_loss(readouts, hidden, batch["layout"]))
+                                  layout_loss=(lambda hidden: layout_loss(
+                                      readouts, hidden, (batch["layout"] - layout_scale[0]) / layout_scale[1]))
                                   if readouts is not None else None, layout_weight=cfg.layout_weight)
         return out["total"], {"traj": float(out["traj"].detach()),
                               "video": float(out["video"].detach()) if "video" in out else math.nan,
