@@ -140,10 +140,10 @@ def probe_road_layout(train: SceneFeatures, val: SceneFeatures, train_layout: to
     {"oracle": probe(...) of the MLP given the true layout, "readout": {"camera pixels": readout_r2(the
     camera -> the layout's offsets) if camera is given, "exit L": readout_r2(exit L's tokens -> ...)}}."""
     out = {"oracle": probe(train, val, train_layout, val_layout, cfg, noise), "readout": {}}
+    targets = layout_offsets(train_layout), layout_offsets(val_layout)
     if camera is not None:
-        out["readout"]["camera pixels"] = readout_r2(*camera, layout_offsets(train_layout), layout_offsets(val_layout))
+        out["readout"]["camera pixels"] = readout_r2(*camera, *targets)
     items = list(enumerate(exits))
     for e, block in (progress(items, len(items), "readout") if progress else items):
-        out["readout"][f"exit {block}"] = readout_r2(train.exit_hidden[:, e], val.exit_hidden[:, e],
-                                                     layout_offsets(train_layout), layout_offsets(val_layout))
+        out["readout"][f"exit {block}"] = readout_r2(train.exit_hidden[:, e], val.exit_hidden[:, e], *targets)
     return out

@@ -121,7 +121,7 @@ class LoraData:
     def batch(self, idx: torch.Tensor) -> dict:
         state = dataclasses.replace(self.state, tokens=self.state.tokens[idx], context=self.state.context[idx])
         return {"state": state, "ego_status": self.ego_status[idx], "history": self.history[idx],
-                "expert": self.expert[idx], "layout": self.layout[idx]}
+                "expert": self.expert[idx]}
 
 
 def lora_data(model, scenes, frames: np.ndarray, progress=None, chunk: int = 64) -> LoraData:
@@ -205,8 +205,8 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
     std = feature_std(model, data, cfg.feature_std_scenes) * cfg.feature_noise if cfg.feature_noise else None
     params = trainable(model)
     readouts = layout_readouts(model, data, cfg.seed) if cfg.layout_weight else None
-    layout_scale = (data.layout.mean(0), data.layout.std(0) + 1e-6)  # every entry weighs the same in the MSE
-    if readouts is not None:
+    if readouts is not None:  # standardised: every entry weighs the same in the MSE
+        layout_target = (data.layout - data.layout.mean(0)) / (data.layout.std(0) + 1e-6)
         params.update({f"layout_readout.{n}": p for n, p in readouts.named_parameters()})
     for p in model.parameters():
         p.requires_grad_(False)
@@ -226,12 +226,9 @@ def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict,
             return ti2v_loss(m, data.video.latents[idx], data.video.token_ids[idx], generator, m.cfg.noise,
                              cfg.caption_dropout)[0]
 
-        batch = data.batch(idx)
-        out = lora_imitation_loss(model, batch, generator, video_loss if cfg.video_weight else None,
-                                  cfg.video_weight, std,
-                                  layout_loss=(lambda hidden: layout_loss(
-                                      readouts, hidden, (batch["layout"] - layout_scale[0]) / layout_scale[1]))
-                                  if readouts is not None else None, layout_weight=cfg.layout_weight)
+        aux = (lambda hidden: layout_loss(readouts, hidden, layout_target[idx])) if readouts is not None else None
+        out = lora_imitation_loss(model, data.batch(idx), generator, video_loss if cfg.video_weight else None,
+                                  cfg.video_weight, std, layout_loss=aux, layout_weight=cfg.layout_weight)
         return out["total"], {"traj": float(out["traj"].detach()),
                               "video": float(out["video"].detach()) if "video" in out else math.nan,
                               "layout": float(out["layout"].detach()) if "layout" in out else math.nan}

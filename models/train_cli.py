@@ -426,7 +426,7 @@ def _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, eg
     import numpy as np
     import torch
 
-    from models.feature_probe import camera_tokens, probe_exits, probe_road_layout, road_layout
+    from models.feature_probe import CAMERA_READOUT_WH, camera_tokens, probe_exits, probe_road_layout, road_layout
     from scenes.progress import progress
 
     noise = 1.0 if args.feature_noise is None else args.feature_noise
@@ -452,7 +452,8 @@ def _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, eg
           f"{row['val_ade_m'] - base:>+13.3f}   (privileged: the bound a perfect road perception gives)")
     print(f"\n{'road layout read out of':<28}{'train R^2':>12}{'val R^2':>11}   (linear, models.feature_probe.readout_r2)")
     for name, r in layout["readout"].items():
-        label = "the camera image (32 x 16)" if name == "camera pixels" else f"{name} tokens"
+        label = ("the camera image ({} x {})".format(*CAMERA_READOUT_WH) if name == "camera pixels"
+                 else f"{name} tokens")
         print(f"{label:<28}{r['train_r2']:>12.2f}{r['val_r2']:>11.2f}")
     print(f"wrote {record_path}")
     return 0
