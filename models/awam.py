@@ -40,6 +40,12 @@ class PrologueState:
     """Token grid (F_lat, H/32, W/32)."""
 
 
+def exit_token_grid(cfg: AWAMConfig) -> tuple[int, int, int]:
+    """(F_lat, H, W) of the backbone's tokens (frame-major): latent frames x the latent grid over the patch."""
+    (h, w), (pf, ph, pw) = cfg.camera.latent_hw, cfg.backbone.patch_size
+    return cfg.camera.latent_frames // pf, h // ph, w // pw
+
+
 def _build_image_encoder(cfg: AWAMConfig) -> tuple[nn.Module | None, str | None]:
     from models.image_encoder import build_image_encoder
     try:
@@ -64,7 +70,7 @@ def build_component(cfg: AWAMConfig, name: str) -> nn.Module | None:
     if name == "text_encoder":
         return _build_text_encoder(cfg)
     if name == "heads":
-        return nn.ModuleList(TrajectoryHead(cfg.backbone.dim, cfg.head) for _ in cfg.exits)
+        return nn.ModuleList(TrajectoryHead(cfg.backbone.dim, cfg.head, exit_token_grid(cfg)) for _ in cfg.exits)
     if name == "scorer":
         return TrajectoryScorer(cfg)
     raise ValueError(f"unknown component '{name}'")

@@ -124,7 +124,10 @@ class HeadConfig:
     the same eps error costs a third of the metres.
     "ego-mlp-residual": the poses minus the plan of the head's own ego-status MLP (`ego_prior`, the network of
     models/ego_mlp.py, trained alone on the same scenes and frozen), normalised by prior_residual_min /
-    prior_residual_range: the DiT corrects the ego-state plan within that box and cannot leave it."""
+    prior_residual_range: the DiT corrects the ego-state plan within that box and cannot leave it.
+    "road-mlp-residual": the same with a camera-informed prior: the head's ego-status MLP is given also an
+    estimate of the road ahead that its `road_readout` (models/road_prior.py) reads from the head's own exit
+    tokens; both are trained out of fold before the heads, then frozen."""
     prediction: str = "eps"
     """What the DiT outputs: "eps", the noise (ReCogDrive, DDPM), or "sample", the clean normalised target
     x0 (diffusers' prediction_type "sample"); the sampler turns either into eps for the same DDIM update."""
@@ -134,7 +137,9 @@ class HeadConfig:
     """The residual box covers every expert of the 3,000 seed-0 training scenes (scenes/): residual x
     -38.1 ... 14.0 m (hard braking from 26 m/s reaches -38), y -20.6 ... 23.0 m, heading +-1.68 rad."""
     prior_hidden: int = 512
-    """Hidden width of the ego prior (target "ego-mlp-residual"); the ego-status MLP baseline's width."""
+    """Hidden width of the ego prior (targets "ego-mlp-residual", "road-mlp-residual"); the baseline's width."""
+    road_readout_channels: int = 32
+    """Channels per token of the road readout (target "road-mlp-residual")."""
     prior_residual_min: tuple[float, float, float] = (-8.4, -5.0, -0.36)
     prior_residual_range: tuple[float, float, float] = (12.0, 10.0, 0.72)
     """The box of the correction to the ego prior's plan (target "ego-mlp-residual"): x -8.4 ... 3.6 m,
@@ -164,8 +169,9 @@ class HeadConfig:
         if min(self.norm_range + self.residual_range + self.prior_residual_range) <= 0 or self.pose_interval_s <= 0:
             raise ValueError("head.norm_range, head.residual_range, head.prior_residual_range and "
                              "head.pose_interval_s must be positive")
-        if self.prior_hidden < 1:
-            raise ValueError(f"head.prior_hidden must be positive, got {self.prior_hidden}")
+        if self.prior_hidden < 1 or self.road_readout_channels < 1:
+            raise ValueError(f"head.prior_hidden and head.road_readout_channels must be positive, got "
+                             f"{self.prior_hidden}, {self.road_readout_channels}")
         for name, n in (("ego_status_scale", self.ego_status_dim),
                         ("history_scale", self.history_frames * self.action_dim)):
             value = getattr(self, name)
@@ -175,15 +181,15 @@ class HeadConfig:
     @property
     def target_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(min, range) of the normalised target: the residual box for "cv-residual", the prior's correction
-        box for "ego-mlp-residual", else the pose box."""
+        box for the two MLP priors, else the pose box."""
         if self.target == "cv-residual":
             return self.residual_min, self.residual_range
-        if self.target == "ego-mlp-residual":
+        if self.target in ("ego-mlp-residual", "road-mlp-residual"):
             return self.prior_residual_min, self.prior_residual_range
         return self.norm_min, self.norm_range
 
 
-HEAD_TARGETS = ("absolute", "cv-residual", "ego-mlp-residual")
+HEAD_TARGETS = ("absolute", "cv-residual", "ego-mlp-residual", "road-mlp-residual")
 HEAD_PREDICTIONS = ("eps", "sample")
 PLAN_FITS = ("none", "kinematic-cubic")
 

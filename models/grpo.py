@@ -31,10 +31,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from models.head import EGO_PRIOR, DDIMStep, TrajectoryHead, ddim_steps, ddim_update
+from models.head import PRIOR_PARTS, DDIMStep, TrajectoryHead, ddim_steps, ddim_update
 
-FROZEN_HEAD_PARTS = ("proj.", EGO_PRIOR)
-"""Head parameters RL leaves as they are: the feature projection and the ego prior."""
+FROZEN_HEAD_PARTS = ("proj.", *PRIOR_PARTS)
+"""Head parameters RL leaves as they are: the feature projection and the prior networks."""
 
 REWARD_WEIGHTS = {"ep": 10.0, "ttc": 5.0, "comf": 2.0, "ddc": 0.0}
 """RL reward weights (paper appendix; ReCogDrive `PDMScorerConfig(progress_weight=10, ttc_weight=5,
@@ -119,10 +119,11 @@ def step_weights(k: int, gamma: float) -> torch.Tensor:
 
 
 def to_trajectory(head: TrajectoryHead, chain: torch.Tensor, ego_status: torch.Tensor,
-                  history: torch.Tensor) -> torch.Tensor:
+                  history: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
     """Metres/radians [B, T, A] of the chains' last states, as `TrajectoryHead.sample` returns them (ego_status
-    [B, 8] and history [B, 12] give the head's prior, ego_status its plan fit)."""
-    return head.plan(chain[:, -1], ego_status, history)
+    [B, 8], history [B, 12] and, for "road-mlp-residual", the exit tokens h give the head's prior, ego_status
+    its plan fit)."""
+    return head.plan(chain[:, -1], ego_status, history, h)
 
 
 def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history, score: Callable,
@@ -134,7 +135,7 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
     hg, eg, sg = rep(h), rep(ego_status), rep(history)
     with torch.no_grad():
         chain = sample_chain(head, hg, eg, sg, steps, gen)
-        trajs = to_trajectory(head, chain, eg, sg).view(b, g, *chain.shape[2:])
+        trajs = to_trajectory(head, chain, eg, sg, hg).view(b, g, *chain.shape[2:])
         rewards = torch.as_tensor(score(trajs.numpy()), dtype=torch.float32)
         adv = group_advantages(rewards).reshape(-1)
         ref_chain = sample_chain(ref, h, ego_status, history, steps, gen)
@@ -146,7 +147,7 @@ def grpo_loss(head: TrajectoryHead, ref: TrajectoryHead, h, ego_status, history,
 
 
 def actor_parameters(head: TrajectoryHead) -> list[torch.nn.Parameter]:
-    """The action DiT: every head parameter except the feature projection and the frozen ego prior."""
+    """The action DiT: every head parameter except the feature projection and the frozen prior networks."""
     return [p for n, p in head.named_parameters() if not n.startswith(FROZEN_HEAD_PARTS)]
 
 

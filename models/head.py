@@ -13,7 +13,9 @@ Shapes (B batch, L scene tokens, D backbone width, E = cfg.width, T = horizon = 
   trajectories [B, T, A] in metres / radians, current rear-axle frame; the DiT works on the min-max
   normalised values in [-1, 1] of the poses (cfg.target "absolute", ReCogDrive), of the poses minus the
   constant-velocity extrapolation of ego_status's velocity ("cv-residual"), or of the poses minus the plan of
-  the head's frozen ego-status MLP (`ego_prior`, "ego-mlp-residual"). The sampler returns the plan
+  the head's frozen ego-status MLP (`ego_prior`, "ego-mlp-residual"), or of the poses minus the plan of its
+  frozen camera-informed prior ("road-mlp-residual": `ego_prior` given `road_readout`'s estimate of the road
+  ahead from h, models/road_prior.py). The sampler returns the plan
   after cfg.plan_fit (the tiny preset: its kinematic cubic fit, a fixed linear map inside the graph).
 """
 from __future__ import annotations
@@ -34,7 +36,14 @@ RMS_EPS = 1e-6
 """RMSNorm epsilon of the action DiT (the reference leaves it unverified; diffusers-style default)."""
 ROPE_THETA = 10000.0
 EGO_PRIOR = "ego_prior."
-"""Key prefix (inside a head) of the frozen ego-status MLP of target "ego-mlp-residual": no stage trains it."""
+"""Key prefix (inside a head) of the frozen ego-status MLP of targets "ego-mlp-residual" and "road-mlp-residual"."""
+PRIOR_PARTS = (EGO_PRIOR, "road_readout.")
+"""Key prefixes (inside a head) of the frozen prior networks: no stage trains them after they are installed."""
+
+
+def is_prior_key(name: str) -> bool:
+    """Whether a model or head key (e.g. "heads.2.road_readout.out.weight") belongs to a frozen prior."""
+    return any(f".{part}" in f".{name}" for part in PRIOR_PARTS)
 
 
 def least_squares_fit(times: np.ndarray, powers: tuple[int, ...]) -> np.ndarray:
@@ -304,7 +313,8 @@ class SceneCache:
 class TrajectoryHead(nn.Module):
     """P_l + action DiT of one exit. All noise is an explicit argument; nothing here draws random numbers."""
 
-    def __init__(self, backbone_dim: int, cfg: HeadConfig):
+    def __init__(self, backbone_dim: int, cfg: HeadConfig, token_grid: tuple[int, int, int] | None = None):
+        """token_grid (F, H, W) of the exit tokens: needed by target "road-mlp-residual" (its readout)."""
         super().__init__()
         if cfg.width % cfg.num_heads or (cfg.width // cfg.num_heads) % 2:
             raise ValueError(f"head width {cfg.width} must split into {cfg.num_heads} heads of even width")
@@ -345,6 +355,14 @@ class TrajectoryHead(nn.Module):
             from models.ego_mlp import EgoStatusMLP
             with torch.random.fork_rng(devices=[]):  # the other weights draw what they draw without it
                 self.ego_prior = EgoStatusMLP(cfg.prior_hidden)
+        if cfg.target == "road-mlp-residual":  # set by models.road_prior.train_road_prior, frozen from then on
+            from models.ego_mlp import EgoStatusMLP
+            from models.road_prior import ROAD_ESTIMATE_DIM, RoadReadout
+            if token_grid is None or math.prod(token_grid) < 1:
+                raise ValueError('head target "road-mlp-residual" needs the exit token grid (F, H, W)')
+            with torch.random.fork_rng(devices=[]):
+                self.road_readout = RoadReadout(backbone_dim, token_grid, cfg.road_readout_channels)
+                self.ego_prior = EgoStatusMLP(cfg.prior_hidden, extra=ROAD_ESTIMATE_DIM)
 
     def initialize_weights(self) -> None:
         """Xavier linears, N(0, 0.02) positions, zero adaLN / final modulation (DiT convention)."""
@@ -360,25 +378,32 @@ class TrajectoryHead(nn.Module):
         nn.init.zeros_(self.model.final_layer.modulation_proj[1].bias)
 
     # --- normalisation -----------------------------------------------------------------------------
-    def prior(self, ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+    def prior(self, ego_status: torch.Tensor, history: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
         """[B, T, A] the part of the trajectory the DiT does not denoise (metres / radians): zeros for target
         "absolute"; for "cv-residual" the constant-velocity poses (vx t_k, vy t_k, 0) of ego_status[:, 4:6]
         (m/s, current frame) at t_k = k * pose_interval_s; for "ego-mlp-residual" the plan of `ego_prior`
-        from ego_status [B, 8] and history [B, 12]."""
+        from ego_status [B, 8] and history [B, 12]; for "road-mlp-residual" its plan given also
+        `road_readout(h)`, the road estimate from the exit tokens h [B, L, D] (clean ones: no training noise)."""
         b = ego_status.shape[0]
         if self.cfg.target == "absolute":
             return ego_status.new_zeros(b, self.cfg.horizon, self.cfg.action_dim)
         if self.cfg.target == "ego-mlp-residual":
             return self.ego_prior(ego_status, history)
+        if self.cfg.target == "road-mlp-residual":
+            if h is None:
+                raise ValueError('head target "road-mlp-residual": the prior needs the exit tokens h')
+            return self.ego_prior(ego_status, history, self.road_readout(h))
         xy = ego_status[:, None, 4:6] * self.pose_times[None, :, None]
         return F.pad(xy, (0, self.cfg.action_dim - 2))
 
-    def normalize(self, traj: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+    def normalize(self, traj: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
+                  h: torch.Tensor | None = None) -> torch.Tensor:
         """Metres/radians [B, T, 3] -> the DiT's space: (traj - prior) min-max mapped to [-1, 1] (not clamped)."""
-        return 2 * (traj - self.prior(ego_status, history) - self.norm_min) / self.norm_range - 1
+        return 2 * (traj - self.prior(ego_status, history, h) - self.norm_min) / self.norm_range - 1
 
-    def denormalize(self, x: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
-        return (x + 1) / 2 * self.norm_range + self.norm_min + self.prior(ego_status, history)
+    def denormalize(self, x: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
+                    h: torch.Tensor | None = None) -> torch.Tensor:
+        return (x + 1) / 2 * self.norm_range + self.norm_min + self.prior(ego_status, history, h)
 
     def fit_plan(self, traj: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
         """cfg.plan_fit of a plan [B, T, 3] in metres/radians: itself ("none"), or for "kinematic-cubic" the
@@ -390,10 +415,11 @@ class TrajectoryHead(nn.Module):
         xy = cv + torch.matmul(self.fit_position, traj[..., :2] - cv)
         return torch.cat([xy, torch.matmul(self.fit_heading, traj[..., 2:])], dim=-1)
 
-    def plan(self, x: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+    def plan(self, x: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
+             h: torch.Tensor | None = None) -> torch.Tensor:
         """The plan [B, T, 3] (metres/radians) of a final denoised state x [B, T, 3]: clamped to the box,
-        denormalised, then fitted (cfg.plan_fit)."""
-        return self.fit_plan(self.denormalize(x.clamp(-1.0, 1.0), ego_status, history), ego_status)
+        denormalised (h: the exit tokens, for the prior of "road-mlp-residual"), then fitted (cfg.plan_fit)."""
+        return self.fit_plan(self.denormalize(x.clamp(-1.0, 1.0), ego_status, history, h), ego_status)
 
     # --- conditioning ------------------------------------------------------------------------------
     def encode_scene(self, h: torch.Tensor) -> SceneCache:
@@ -462,16 +488,18 @@ class TrajectoryHead(nn.Module):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
             eps = self.as_eps(x, self._dit(x, t, scene, ego_emb, his_emb), t)
             x = ddim_update(x, eps, step, noise_steps[:, i], self.cfg.noise_clip)
-        return self.plan(x, ego_status, history)
+        return self.plan(x, ego_status, history, h)
 
     def training_loss(self, h: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
-                      target: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+                      target: torch.Tensor, t: torch.Tensor, noise: torch.Tensor,
+                      prior_h: torch.Tensor | None = None) -> torch.Tensor:
         """MSE of the DiT output against eps (prediction "eps") or the normalised target x0 ("sample").
         target [B, T, A] metres/radians; t int64 [B] in [0, train_steps); noise [B, T, A] ~ N(0, I).
         x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise with x0 the normalised target (`normalize`: minus
-        the prior of cfg.target)."""
+        the prior of cfg.target). prior_h: the tokens the prior reads when h carries training noise (the
+        clean ones, as at test time); default h."""
         abar = self.alphas_cumprod[t][:, None, None]
-        x0 = self.normalize(target, ego_status, history)
+        x0 = self.normalize(target, ego_status, history, h if prior_h is None else prior_h)
         x_t = abar.sqrt() * x0 + (1 - abar).sqrt() * noise
         out = self.dit_output(x_t, self._step_tensor(t, x_t), self.encode_scene(h), ego_status, history)
         return F.mse_loss(out, noise if self.cfg.prediction == "eps" else x0)

@@ -52,7 +52,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from models.head import EGO_PRIOR
+from models.head import is_prior_key
 from models.scorer_fit import refit_scorer
 
 
@@ -188,7 +188,7 @@ def layout_loss(readouts, hidden: list[torch.Tensor], layout: torch.Tensor) -> t
 
 def trainable(model) -> dict:
     return {n: p for n, p in model.named_parameters()
-            if "lora_" in n or (n.startswith("heads.") and EGO_PRIOR not in n)}
+            if "lora_" in n or (n.startswith("heads.") and not is_prior_key(n))}
 
 
 def train_lora(model, data: LoraData, cfg: LoraStageConfig, *, run_config: dict, state_file=None,

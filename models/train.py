@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
-from models.head import EGO_PRIOR
+from models.head import is_prior_key
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
 DEFAULT_BASE = "random-init:tiny:0"
@@ -76,11 +76,11 @@ def trainable_keys(model: AdaptiveWAM) -> list[str]:
 
 
 def freeze_base(model: AdaptiveWAM) -> list[torch.nn.Parameter]:
-    """requires_grad only on the trainable tensors, a head's frozen ego prior (EGO_PRIOR) excepted: it is
-    written with the heads but never updated. Returns those parameters."""
+    """requires_grad only on the trainable tensors, a head's frozen prior networks (`is_prior_key`) excepted:
+    they are written with the heads but never updated. Returns those parameters."""
     params = []
     for name, p in model.named_parameters():
-        p.requires_grad_(name.startswith(TRAINABLE_PREFIXES) and EGO_PRIOR not in name)
+        p.requires_grad_(name.startswith(TRAINABLE_PREFIXES) and not is_prior_key(name))
         if p.requires_grad:
             params.append(p)
     return params
@@ -305,14 +305,16 @@ class StepLog:
 class ActorObjective(nn.Module):
     """The heads' imitation loss as one module, so DistributedDataParallel can wrap it (its forward is the
     call DDP hooks). forward(h [B, E, L, D], ego_status [B, 8], history [B, 12], expert [B, 8, 3],
-    t int64 [E, B], noise [E, B, 8, 3]) -> per-exit eps MSE [E]."""
+    t int64 [E, B], noise [E, B, 8, 3], clean [B, E, L, D] or None: h before the training's feature noise,
+    what a head's prior reads) -> per-exit eps MSE [E]."""
 
     def __init__(self, heads: nn.ModuleList):
         super().__init__()
         self.heads = heads
 
-    def forward(self, h, ego_status, history, expert, t, noise) -> torch.Tensor:
-        return torch.stack([head.training_loss(h[:, i], ego_status, history, expert, t[i], noise[i])
+    def forward(self, h, ego_status, history, expert, t, noise, clean=None) -> torch.Tensor:
+        return torch.stack([head.training_loss(h[:, i], ego_status, history, expert, t[i], noise[i],
+                                               None if clean is None else clean[:, i])
                             for i, head in enumerate(self.heads)])
 
 
@@ -488,11 +490,11 @@ def train(model: AdaptiveWAM, feats: SceneFeatures, scenes, tc: TrainConfig,
             group["lr"] = lr_at(step)
         idx = torch.randint(0, n, (tc.batch,), generator=gen)
         t, noise = draw_actor_noise(model, tc.batch, gen)
-        hidden = feats.exit_hidden[idx]
+        hidden = clean = feats.exit_hidden[idx]
         if tc.feature_noise:
             hidden = hidden + tc.feature_noise * feature_std[None, :, None, None] * torch.randn(hidden.shape, generator=gen)
-        idx, t, noise, hidden = idx[rows], t[:, rows], noise[:, rows], hidden[rows]
-        losses = actor(hidden, feats.ego_status[idx], feats.history[idx], feats.expert[idx], t, noise)
+        idx, t, noise, hidden, clean = idx[rows], t[:, rows], noise[:, rows], hidden[rows], clean[rows]
+        losses = actor(hidden, feats.ego_status[idx], feats.history[idx], feats.expert[idx], t, noise, clean)
         opt_actor.zero_grad(set_to_none=True)
         losses.sum().backward()
         opt_actor.step()

@@ -275,6 +275,9 @@ def run(args) -> int:
             print("ego prior: the ego-status MLP baseline trained above, frozen, in every head", flush=True)
     train_feats = cached_scene_features(model, train_scenes, cache("train"), progress, feature_base)
     val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
+    road_prior = {}
+    if args.stage == "heads":
+        road_prior = _install_road_priors(args, model, train_feats, train_scenes, val_feats, val_scenes, ego_cfg)
     if args.stage == "probe":
         return _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, ego_cfg, start)
     from models.stage_cli import stop_file_path
@@ -338,6 +341,7 @@ def run(args) -> int:
                       "scorer": None if e.scorer_loss is None else round(e.scorer_loss, 5)} for e in log],
         "val_metrics": metrics,
         **({"val_metrics_before_grpo": before} if before is not None else {}),
+        **({"road_prior": road_prior} if road_prior else {}),
         "seconds": round(time.perf_counter() - start, 1),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "checkpoint_bytes": out.stat().st_size,
@@ -415,6 +419,27 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
           f"{refit['steps']} steps); {record['seconds']:.0f} s")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {record_path}")
     return 0
+
+
+def _install_road_priors(args, model, train_feats, train_scenes, val_feats, val_scenes, ego_cfg) -> dict:
+    """Heads of target "road-mlp-residual": train their frozen priors (models.road_prior) before the heads,
+    unless a resume point of this --out exists (it holds them: they are head parameters). Returns the
+    per-exit readout R^2 record ({} when restored or for other targets)."""
+    from models.road_prior import install_road_priors
+    from models.train_state import state_path
+    from scenes.progress import progress
+
+    if not any(h.cfg.target == "road-mlp-residual" for h in model.heads):
+        return {}
+    if state_path(args.out).exists():
+        print("road prior: restored with the heads from the resume point", flush=True)
+        return {}
+    table = install_road_priors(model, train_feats, train_scenes, ego_cfg, val=(val_feats, val_scenes),
+                                progress=progress)
+    for name, row in table.items():
+        print(f"road prior {name}: readout R^2 out of fold on train {row['oof_r2']:.2f}, val {row['val_r2']:.2f}",
+              flush=True)
+    return table
 
 
 def _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, ego_cfg, start) -> int:
