@@ -346,22 +346,38 @@ def test_kinematic_cubic_plan_fit_keeps_kinematic_plans_and_removes_jitter():
         dataclasses.replace(tiny().head, plan_fit="spline")
 
 
-def test_an_ego_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path):
-    """target "ego-mlp-residual" keeps the bundle's head contract: the prior is computed inside the head graph
+def _install_ego_prior(model) -> None:
+    from models.ego_mlp import EgoStatusMLP, install_prior
+
+    install_prior(model, EgoStatusMLP(model.cfg.head.prior_hidden))
+
+
+def _perturb_road_prior(model) -> None:
+    with torch.no_grad():  # statistics away from the identity, so a dropped one would show
+        for head in model.heads:
+            head.road_readout.token_mean.normal_(0, 0.3)
+            head.road_readout.out_std.uniform_(0.5, 2.0)
+
+
+@pytest.mark.parametrize("target, setup, exit_index", [("ego-mlp-residual", _install_ego_prior, -1),
+                                                       ("road-mlp-residual", _perturb_road_prior, 2)])
+def test_a_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path, target, setup,
+                                                                                      exit_index):
+    """Targets "ego-mlp-residual" and "road-mlp-residual" keep the bundle's head contract: the prior (for
+    the second, its road readout of the `hidden` input too) is computed inside the head graph
     (export.graphs.HeadGraph, the same inputs and output), and onnxruntime's plan equals PyTorch's."""
     import onnxruntime as ort
 
     from export.graphs import HeadGraph
     from export.onnx_export import export_graph
     from models.awam import AdaptiveWAM
-    from models.ego_mlp import EgoStatusMLP, install_prior
 
     cfg = tiny()
-    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target="ego-mlp-residual"))
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target=target))
     torch.manual_seed(0)
     model = AdaptiveWAM(cfg).eval()
-    install_prior(model, EgoStatusMLP(cfg.head.prior_hidden))
-    graph = HeadGraph(model, cfg.exits[-1]).eval()
+    setup(model)
+    graph = HeadGraph(model, cfg.exits[exit_index]).eval()
     g = torch.Generator().manual_seed(5)
     inputs = {"hidden": torch.randn(1, 96, cfg.backbone.dim, generator=g),
               "ego_status": torch.tensor([[0.0, 1.0, 0.0, 0.0, 24.0, 0.3, -0.5, 0.1]]),

@@ -1,5 +1,5 @@
 """Head target "road-mlp-residual" (models/road_prior.py): the camera-informed prior reads the road from the
-exit tokens, is fitted out of fold, stays frozen in every stage, and exports inside the head graph."""
+exit tokens, is fitted out of fold and stays frozen in every stage (its export: tests/test_head.py)."""
 from __future__ import annotations
 
 import dataclasses
@@ -109,38 +109,6 @@ def test_a_road_prior_head_needs_the_token_grid():
 
     with pytest.raises(ValueError, match="token grid"):
         TrajectoryHead(tiny().backbone.dim, _road_cfg().head)
-
-
-def test_a_road_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path):
-    """The readout and the MLP run inside the head graph (export.graphs.HeadGraph: the same inputs and
-    output as every head), and onnxruntime's plan equals PyTorch's."""
-    import onnxruntime as ort
-
-    from export.graphs import HeadGraph
-    from export.onnx_export import export_graph
-    from models.awam import AdaptiveWAM
-
-    cfg = _road_cfg()
-    torch.manual_seed(0)
-    model = AdaptiveWAM(cfg).eval()
-    with torch.no_grad():  # statistics away from the identity, so a dropped buffer would show
-        for head in model.heads:
-            head.road_readout.token_mean.normal_(0, 0.3)
-            head.road_readout.out_std.uniform_(0.5, 2.0)
-    graph = HeadGraph(model, cfg.exits[2]).eval()
-    g = torch.Generator().manual_seed(5)
-    inputs = {"hidden": torch.randn(1, 96, cfg.backbone.dim, generator=g),
-              "ego_status": torch.tensor([[0.0, 1.0, 0.0, 0.0, 24.0, 0.3, -0.5, 0.1]]),
-              "history": torch.tensor([[-6.0 * (3 - k) if j == 0 else 0.0 for k in range(4) for j in range(3)]]),
-              "noise_init": torch.randn(1, 8, 3, generator=g),
-              "noise_steps": torch.randn(1, len(cfg.head.ddim_timesteps), 8, 3, generator=g)}
-    with torch.no_grad():
-        ours = graph(*inputs.values())
-    export_graph(graph, inputs, ["trajectory"], tmp_path / "head.onnx")
-    session = ort.InferenceSession(str(tmp_path / "head.onnx"), providers=["CPUExecutionProvider"])
-    assert [i.name for i in session.get_inputs()] == list(inputs)
-    (theirs,) = session.run(None, {k: v.numpy() for k, v in inputs.items()})
-    np.testing.assert_allclose(theirs, ours.numpy(), rtol=0, atol=2e-4)
 
 
 def test_install_then_imitation_and_rl_leave_the_road_prior_as_installed():
