@@ -101,6 +101,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "and write it (default: TrainConfig.ema_decay; 0: the last weights)")
     parser.add_argument("--ego-mlp-steps", type=int, default=3000, metavar="N",
                         help="updates of the ego-status MLP baseline (default: 3000)")
+    parser.add_argument("--road-prior-steps", type=int, default=None, metavar="N",
+                        help="heads of target road-mlp-residual: steps of each road-readout fit (default 2000)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (bitwise determinism: 1)")
     parser.add_argument("--record", metavar="JSON", default=None,
                         help="training record (default: the checkpoint path with .json)")
@@ -129,7 +131,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args) -> None:
-    for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps"):
+    for name in ("steps", "batch", "threads", "head_sample_points", "head_sample_scenes", "ego_mlp_steps",
+                 "road_prior_steps"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.save_every < 1 or (args.stop_after is not None and args.stop_after < 1) or args.imagine_val < 1:
@@ -425,7 +428,7 @@ def _install_road_priors(args, model, train_feats, train_scenes, val_feats, val_
     """Heads of target "road-mlp-residual": train their frozen priors (models.road_prior) before the heads,
     unless a resume point of this --out exists (it holds them: they are head parameters). Returns the
     per-exit readout R^2 record ({} when restored or for other targets)."""
-    from models.road_prior import install_road_priors
+    from models.road_prior import RoadPriorConfig, install_road_priors
     from models.train_state import state_path
     from scenes.progress import progress
 
@@ -434,7 +437,8 @@ def _install_road_priors(args, model, train_feats, train_scenes, val_feats, val_
     if state_path(args.out).exists():
         print("road prior: restored with the heads from the resume point", flush=True)
         return {}
-    table = install_road_priors(model, train_feats, train_scenes, ego_cfg, val=(val_feats, val_scenes),
+    cfg = RoadPriorConfig(seed=args.seed, **({"steps": args.road_prior_steps} if args.road_prior_steps else {}))
+    table = install_road_priors(model, train_feats, train_scenes, ego_cfg, cfg, val=(val_feats, val_scenes),
                                 progress=progress)
     for name, row in table.items():
         print(f"road prior {name}: readout R^2 out of fold on train {row['oof_r2']:.2f}, val {row['val_r2']:.2f}",
