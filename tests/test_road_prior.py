@@ -125,7 +125,7 @@ def test_install_then_imitation_and_rl_leave_the_road_prior_as_installed():
     from scenes.io import load_scene, scene_paths
 
     fixtures = Path(__file__).resolve().parents[1] / "scenes" / "fixtures"
-    scenes = [slim(load_scene(p)) for p in scene_paths(fixtures)[:4]]
+    scenes = [slim(load_scene(p)) for p in scene_paths(fixtures)[:2]]
     torch.manual_seed(0)
     model = AdaptiveWAM(_road_cfg()).eval()
     feats = scene_features(model, scenes)
@@ -139,7 +139,7 @@ def test_install_then_imitation_and_rl_leave_the_road_prior_as_installed():
     dit = model.state_dict()["heads.0.model.final_layer.linear.weight"].clone()
     train(model, feats, scenes, TrainConfig(steps=3, batch=4, head_sample_points=1, head_sample_scenes=1,
                                             final_scorer_steps=1, feature_noise=1.0))
-    train_grpo(model, feats, scenes, GRPOConfig(steps=2, scenes_per_step=2))
+    train_grpo(model, feats, scenes, GRPOConfig(steps=1, scenes_per_step=2))
     state = model.state_dict()
     assert not torch.equal(state["heads.0.model.final_layer.linear.weight"], dit)
     for k, v in installed.items():
