@@ -102,6 +102,16 @@ def layout_offsets(layout: torch.Tensor) -> torch.Tensor:
     return layout.view(len(layout), len(LAYOUT_X_M), 2, LAYOUT_LANES)[:, :, 0].reshape(len(layout), -1)
 
 
+def scene_layouts(scenes) -> torch.Tensor:
+    """[N, 24] float32: `road_layout` of each scene record."""
+    return torch.from_numpy(np.stack([road_layout(s) for s in scenes]))
+
+
+def r_squared(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """1 - SSE / SST pooled over all entries of [N, T], SST about the per-column mean of target."""
+    return float(1 - ((pred - target) ** 2).sum() / ((target - target.mean(0)) ** 2).sum())
+
+
 def _ridge(x: torch.Tensor, y: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
     w = torch.linalg.solve(x.T @ x + alpha * torch.eye(x.shape[1], dtype=x.dtype), x.T @ (y - y.mean(0)))
     return w, y.mean(0)
@@ -125,7 +135,7 @@ def readout_r2(train_tokens: torch.Tensor, val_tokens: torch.Tensor, train_targe
 
     def r2(x, y, fit):
         w, b = fit
-        return float(1 - ((x @ w + b - y) ** 2).sum() / ((y - y.mean(0)) ** 2).sum())
+        return r_squared(x @ w + b, y)
 
     cut = len(xt) - max(1, len(xt) // 6)
     alpha = max(READOUT_ALPHAS, key=lambda a: r2(xt[cut:], yt[cut:], _ridge(xt[:cut], yt[:cut], a)))

@@ -145,7 +145,8 @@ def lora_imitation_loss(model, batch: dict, gen: torch.Generator, video_loss: Ca
     [B, 8], 'history' [B, 12], 'expert' [B, 8, 3]. feature_noise [E] (optional): the std of Gaussian noise
     added to each exit's hidden state before its head (models.train.TrainConfig.feature_noise times each
     exit's feature std). Draw order from gen: models.train.draw_actor_noise, then the feature noise exit by
-    exit; a head's prior reads the clean hidden state. Returns {'traj', 'exits' [E] (detached), 'video' (with a video_loss), 'total'}.
+    exit; a head's prior reads the clean hidden state. Returns {'traj', 'exits' [E] (detached), 'video' (with
+    a video_loss), 'total'}.
     """
     from models.train import draw_actor_noise, exit_hidden_states
 

@@ -29,7 +29,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from models.feature_probe import LAYOUT_LANES, LAYOUT_X_M
+from models.feature_probe import LAYOUT_LANES, LAYOUT_X_M, r_squared
 
 ROAD_ESTIMATE_DIM = len(LAYOUT_X_M) * LAYOUT_LANES
 """The lane offsets the readout estimates (models.feature_probe.layout_offsets): 3 stations x 4 lanes."""
@@ -124,22 +124,16 @@ def new_readout(template: RoadReadout, seed: int) -> RoadReadout:
                            template.out.out_features)
 
 
-@torch.no_grad()
 def out_of_fold(template: RoadReadout, hidden: torch.Tensor, offsets: torch.Tensor,
                 cfg: RoadPriorConfig) -> torch.Tensor:
     """[N, outputs] raw estimates, scene i's from a readout fitted on the other folds (fold = i mod folds)."""
     fold = torch.arange(len(hidden)) % cfg.folds
     out = torch.zeros(len(hidden), template.out.out_features)
     for k in range(cfg.folds):
-        with torch.enable_grad():
-            r = fit_road_readout(new_readout(template, cfg.seed + 1 + k), hidden[fold != k], offsets[fold != k], cfg)
-        out[fold == k] = r.raw(hidden[fold == k])
+        r = fit_road_readout(new_readout(template, cfg.seed + 1 + k), hidden[fold != k], offsets[fold != k], cfg)
+        with torch.no_grad():
+            out[fold == k] = r.raw(hidden[fold == k])
     return out
-
-
-def r_squared(pred: torch.Tensor, target: torch.Tensor) -> float:
-    """1 - SSE / SST over all entries, SST about the per-column mean of target."""
-    return float(1 - ((pred - target) ** 2).sum() / ((target - target.mean(0)) ** 2).sum())
 
 
 def train_road_prior(head, hidden: torch.Tensor, offsets: torch.Tensor, ego_status: torch.Tensor,
@@ -167,18 +161,13 @@ def install_road_priors(model, feats, scenes, ego_cfg, cfg: RoadPriorConfig = Ro
     """Train the prior of every head of target "road-mlp-residual" on the train scenes (`feats`: their
     models.train.SceneFeatures, `scenes`: their records, for the true road layout); `val` (SceneFeatures,
     scenes) adds each readout's val R^2. Returns {"exit L": {"oof_r2", "val_r2"?}} ({} for other targets)."""
-    import numpy as np
-
-    from models.feature_probe import layout_offsets, road_layout
-
-    def offsets(records) -> torch.Tensor:
-        return layout_offsets(torch.from_numpy(np.stack([road_layout(s) for s in records])))
+    from models.feature_probe import layout_offsets, scene_layouts
 
     heads = [(e, block) for e, block in enumerate(model.cfg.exits) if model.heads[e].cfg.target == "road-mlp-residual"]
     if not heads:
         return {}
-    train_offsets = offsets(scenes)
-    val_offsets = offsets(val[1]) if val is not None else None
+    train_offsets = layout_offsets(scene_layouts(scenes))
+    val_offsets = layout_offsets(scene_layouts(val[1])) if val is not None else None
     out = {}
     for e, block in (progress(heads, len(heads), "road prior") if progress else heads):
         head = model.heads[e]

@@ -455,12 +455,12 @@ def _run_probe(args, model, train_feats, val_feats, train_scenes, val_scenes, eg
     import numpy as np
     import torch
 
-    from models.feature_probe import CAMERA_READOUT_WH, camera_tokens, probe_exits, probe_road_layout, road_layout
+    from models.feature_probe import CAMERA_READOUT_WH, camera_tokens, probe_exits, probe_road_layout, scene_layouts
     from scenes.progress import progress
 
     noise = 1.0 if args.feature_noise is None else args.feature_noise
     table = probe_exits(train_feats, val_feats, model.cfg.exits, ego_cfg, noise, progress)
-    layouts = [torch.from_numpy(np.stack([road_layout(s) for s in scenes])) for scenes in (train_scenes, val_scenes)]
+    layouts = [scene_layouts(scenes) for scenes in (train_scenes, val_scenes)]
     camera = [torch.from_numpy(np.stack([camera_tokens(s) for s in scenes])) for scenes in (train_scenes, val_scenes)]
     layout = probe_road_layout(train_feats, val_feats, *layouts, model.cfg.exits, ego_cfg, noise, progress, camera)
     record = {"stage": "probe", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
