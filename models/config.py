@@ -112,6 +112,11 @@ class HeadConfig:
     ddim_eta: float = 0.0
     noise_clip: float = 1.0
     min_sampling_std: float = 1e-4
+    start_noise_scale: float = 1.0
+    """The DDIM start is x_T = start_noise_scale * noise_init (a sampling temperature on the start only; 1:
+    ReCogDrive's N(0, I) start). Below 1 the sampler starts nearer the prior's plan (the centre of the
+    target box), which pays when the prior is already good (models/default/README.md); GRPO's rollouts
+    start from the same scaled draw. Part of the head graph, so the runtime's draws are unchanged."""
     # Min-max normalisation to [-1, 1] (NAVSIM statistics): x, y, heading. The box of the trajectories
     # themselves (the scorer's input scaling; the head's target box when target == "absolute").
     norm_min: tuple[float, float, float] = (-1.57, -19.68, -1.67)
@@ -169,6 +174,8 @@ class HeadConfig:
         if min(self.norm_range + self.residual_range + self.prior_residual_range) <= 0 or self.pose_interval_s <= 0:
             raise ValueError("head.norm_range, head.residual_range, head.prior_residual_range and "
                              "head.pose_interval_s must be positive")
+        if not 0 <= self.start_noise_scale <= 1:
+            raise ValueError(f"head.start_noise_scale must be in [0, 1], got {self.start_noise_scale}")
         if self.prior_hidden < 1 or self.road_readout_channels < 1:
             raise ValueError(f"head.prior_hidden and head.road_readout_channels must be positive, got "
                              f"{self.prior_hidden}, {self.road_readout_channels}")

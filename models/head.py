@@ -477,13 +477,14 @@ class TrajectoryHead(nn.Module):
                noise_init: torch.Tensor, noise_steps: torch.Tensor) -> torch.Tensor:
         """One trajectory per sample [B, T, A] in metres/radians.
 
-        h [B, L, D]; ego_status [B, 8]; history [B, 12]; noise_init [B, T, A] ~ N(0, I) (the start);
+        h [B, L, D]; ego_status [B, 8]; history [B, 12]; noise_init [B, T, A] ~ N(0, I) (the start, times
+        cfg.start_noise_scale);
         noise_steps [B, n_steps, T, A] ~ N(0, I), clamped to +-noise_clip and used only when ddim_eta > 0.
         Traceable as one graph: the step loop is over the fixed config steps, no value-dependent branches.
         """
         scene = self.encode_scene(h)
         ego_emb, his_emb = self.embed_state(ego_status, history)
-        x = noise_init
+        x = self.cfg.start_noise_scale * noise_init
         for i, step in enumerate(self.steps):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
             eps = self.as_eps(x, self._dit(x, t, scene, ego_emb, his_emb), t)

@@ -155,6 +155,30 @@ def test_step_noise_is_used_only_when_eta_positive():
         assert not torch.allclose(sto.sample(h, ego, hist, n0, ns), sto.sample(h, ego, hist, n0, -ns))
 
 
+def test_start_noise_scale_multiplies_only_the_start_and_is_bounded():
+    """x_T = start_noise_scale * noise_init: a head at scale s given n0 plans as the same head at scale 1 given
+    s * n0; at scale 0 the plan ignores noise_init; GRPO's rollout chains start from the same scaled draw."""
+    from models.grpo import rollout_steps, sample_chain
+
+    h, ego, hist, n0, ns = _inputs()
+    unit = _head(eta=0.5)
+    cooled = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(unit.cfg, start_noise_scale=0.25)).eval()
+    cooled.load_state_dict(unit.state_dict())
+    frozen = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(unit.cfg, start_noise_scale=0.0)).eval()
+    frozen.load_state_dict(unit.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(cooled.sample(h, ego, hist, n0, ns), unit.sample(h, ego, hist, 0.25 * n0, ns))
+        assert not torch.allclose(cooled.sample(h, ego, hist, n0, ns), unit.sample(h, ego, hist, n0, ns))
+        assert torch.equal(frozen.sample(h, ego, hist, n0, ns), frozen.sample(h, ego, hist, -3 * n0, ns))
+        steps = rollout_steps(cooled, 1.0)
+        chain = sample_chain(cooled, h, ego, hist, steps, torch.Generator().manual_seed(7))
+        start = torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(7))
+        torch.testing.assert_close(chain[:, 0], 0.25 * start)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="start_noise_scale"):
+            dataclasses.replace(tiny().head, start_noise_scale=bad)
+
+
 def test_scene_kv_computed_once_per_exit_and_scene_tokens_matter():
     head = _head()
     calls = {"proj": 0, "to_k_cross": 0, "to_q_cross": 0}
@@ -359,13 +383,14 @@ def _perturb_road_prior(model) -> None:
             head.road_readout.out_std.uniform_(0.5, 2.0)
 
 
-@pytest.mark.parametrize("target, setup, exit_index", [("ego-mlp-residual", _install_ego_prior, -1),
-                                                       ("road-mlp-residual", _perturb_road_prior, 2)])
+@pytest.mark.parametrize("target, setup, exit_index, start_scale", [("ego-mlp-residual", _install_ego_prior, -1, 1.0),
+                                                                    ("road-mlp-residual", _perturb_road_prior, 2, 0.25)])
 def test_a_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path, target, setup,
-                                                                                      exit_index):
+                                                                                      exit_index, start_scale):
     """Targets "ego-mlp-residual" and "road-mlp-residual" keep the bundle's head contract: the prior (for
-    the second, its road readout of the `hidden` input too) is computed inside the head graph
-    (export.graphs.HeadGraph, the same inputs and output), and onnxruntime's plan equals PyTorch's."""
+    the second, its road readout of the `hidden` input too) and the start noise scale are computed inside
+    the head graph (export.graphs.HeadGraph, the same inputs and output), and onnxruntime's plan equals
+    PyTorch's."""
     import onnxruntime as ort
 
     from export.graphs import HeadGraph
@@ -373,7 +398,7 @@ def test_a_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_ma
     from models.awam import AdaptiveWAM
 
     cfg = tiny()
-    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target=target))
+    cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, target=target, start_noise_scale=start_scale))
     torch.manual_seed(0)
     model = AdaptiveWAM(cfg).eval()
     setup(model)
