@@ -21,7 +21,7 @@ def test_two_torchrun_processes_give_the_weights_of_one_process_on_the_combined_
     train, val = fixture_split(tmp_path)
     common = ["-m", "awam", "train", "--scenes", str(train), "--val", str(val), "--steps", "4", "--batch", "8",
               "--head-sample-points", "1", "--head-sample-scenes", "2", "--final-scorer-steps", "2",
-              "--ego-mlp-steps", "5", "--threads", "1"]
+              "--ego-mlp-steps", "5", "--road-prior-steps", "5", "--threads", "1"]
     one = tmp_path / "one.safetensors"
     two = tmp_path / "two.safetensors"
     runs = [[sys.executable, *common, "--out", str(one)],
