@@ -85,12 +85,12 @@ def rollout_steps(head: TrajectoryHead, eta: float) -> tuple[DDIMStep, ...]:
 
 
 def sample_chain(head: TrajectoryHead, h, ego_status, history, steps, gen: torch.Generator) -> torch.Tensor:
-    """Stochastic chains [B, K + 1, T, A] in normalised space (x_0 = the start, N(0, I) times
-    cfg.start_noise_scale as in `TrajectoryHead.sample`; x_K = the sample)."""
+    """Stochastic chains [B, K + 1, T, A] in normalised space (x_0 = the start, `TrajectoryHead.start_state`
+    of an N(0, I) draw, as in `TrajectoryHead.sample`; x_K = the sample)."""
     b = h.shape[0]
     cfg = head.cfg
     scene = head.encode_scene(h)
-    x = cfg.start_noise_scale * torch.randn(b, cfg.horizon, cfg.action_dim, generator=gen)
+    x = head.start_state(torch.randn(b, cfg.horizon, cfg.action_dim, generator=gen))
     chain = [x]
     for step in steps:
         eps = head.denoise_step(x, step.t, scene, ego_status, history)

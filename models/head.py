@@ -473,6 +473,11 @@ class TrajectoryHead(nn.Module):
         return torch.full((x_t.shape[0],), int(t), dtype=torch.int64, device=x_t.device)
 
     # --- sampling and training ---------------------------------------------------------------------
+    def start_state(self, noise_init: torch.Tensor) -> torch.Tensor:
+        """The DDIM start x_T [B, T, A] of a standard normal draw noise_init [B, T, A]: cfg.start_noise_scale
+        times it (`sample` and GRPO's rollouts both start here)."""
+        return self.cfg.start_noise_scale * noise_init
+
     def sample(self, h: torch.Tensor, ego_status: torch.Tensor, history: torch.Tensor,
                noise_init: torch.Tensor, noise_steps: torch.Tensor) -> torch.Tensor:
         """One trajectory per sample [B, T, A] in metres/radians.
@@ -484,7 +489,7 @@ class TrajectoryHead(nn.Module):
         """
         scene = self.encode_scene(h)
         ego_emb, his_emb = self.embed_state(ego_status, history)
-        x = self.cfg.start_noise_scale * noise_init
+        x = self.start_state(noise_init)
         for i, step in enumerate(self.steps):
             t = torch.full((x.shape[0],), step.t, dtype=torch.int64, device=x.device)
             eps = self.as_eps(x, self._dit(x, t, scene, ego_emb, his_emb), t)

@@ -160,12 +160,14 @@ def test_start_noise_scale_multiplies_only_the_start_and_is_bounded():
     s * n0; at scale 0 the plan ignores noise_init; GRPO's rollout chains start from the same scaled draw."""
     from models.grpo import rollout_steps, sample_chain
 
+    def at_scale(head: TrajectoryHead, scale: float) -> TrajectoryHead:
+        other = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(head.cfg, start_noise_scale=scale)).eval()
+        other.load_state_dict(head.state_dict())
+        return other
+
     h, ego, hist, n0, ns = _inputs()
     unit = _head(eta=0.5)
-    cooled = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(unit.cfg, start_noise_scale=0.25)).eval()
-    cooled.load_state_dict(unit.state_dict())
-    frozen = TrajectoryHead(tiny().backbone.dim, dataclasses.replace(unit.cfg, start_noise_scale=0.0)).eval()
-    frozen.load_state_dict(unit.state_dict())
+    cooled, frozen = at_scale(unit, 0.25), at_scale(unit, 0.0)
     with torch.no_grad():
         torch.testing.assert_close(cooled.sample(h, ego, hist, n0, ns), unit.sample(h, ego, hist, 0.25 * n0, ns))
         assert not torch.allclose(cooled.sample(h, ego, hist, n0, ns), unit.sample(h, ego, hist, n0, ns))
@@ -383,8 +385,9 @@ def _perturb_road_prior(model) -> None:
             head.road_readout.out_std.uniform_(0.5, 2.0)
 
 
-@pytest.mark.parametrize("target, setup, exit_index, start_scale", [("ego-mlp-residual", _install_ego_prior, -1, 1.0),
-                                                                    ("road-mlp-residual", _perturb_road_prior, 2, 0.25)])
+@pytest.mark.parametrize("target, setup, exit_index, start_scale",
+                         [("ego-mlp-residual", _install_ego_prior, -1, 1.0),
+                          ("road-mlp-residual", _perturb_road_prior, 2, 0.25)])
 def test_a_prior_head_exports_to_a_head_graph_of_the_same_io_that_onnxruntime_matches(tmp_path, target, setup,
                                                                                       exit_index, start_scale):
     """Targets "ego-mlp-residual" and "road-mlp-residual" keep the bundle's head contract: the prior (for
