@@ -4,7 +4,9 @@ stage's closing refit).
 Candidates per training scene (models.train pieces): the expert perturbations (`perturbations`, 11) and the
 model's own head plan at every exit (`sample_exits`, E), each labelled with the evaluator's six components
 (`evaluate_components`). The loss is the soft-label BCE-with-logits of `ScorerObjective` (the paper trains
-its scorer on labels of detached generated trajectories).
+its scorer on labels of detached generated trajectories), optionally with per-component weights
+(`component_weights`, models.train.component_weight_vector; the pool BCE it reports stays unweighted, so
+runs with other weights compare).
 
 Two modes:
 - frozen image encoder (default): only `scorer.traj_mlp.*` / `scorer.heads.*` move; batches of
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from models.config import COMPONENTS
 from models.scorer import TrajectoryScorer
 
 
@@ -64,7 +67,8 @@ def candidate_table(model, feats, scenes, seed: int, progress=None) -> tuple[tor
 
 def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_encoder: bool = False,
                  encoder_lr: float = 3e-4, scenes_per_step: int = 32, warmup: int = 100, state_file=None,
-                 save_every: int = 100, stop_after: int | None = None, stop_file=None, resume_key: str = "") -> dict:
+                 save_every: int = 100, stop_after: int | None = None, stop_file=None, resume_key: str = "",
+                 component_weights: dict[str, float] | None = None) -> dict:
     """Refit the scorer on `scenes` for `steps` updates (AdamW, TrainConfig's scorer lr and weight decay, no
     gradient clipping); the module's docstring gives the two modes. The model's other tensors are
     untouched. Returns the refit's summary for the record: pool BCE (over every candidate, at the current
@@ -75,11 +79,12 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     call again continues it. Its config holds `resume_key` (the caller's identity of the starting weights and
     scenes) and every setting, so another start is refused rather than mixed. The candidate table is
     rebuilt on resume: it depends only on the heads, the scenes and `seed`, none of which the refit moves."""
-    from models.train import ScorerObjective, TrainConfig, scene_features
+    from models.train import ScorerObjective, TrainConfig, component_weight_vector, scene_features, scorer_bce
     from models.train_state import run_loop
 
     if steps < 1 or scenes_per_step < 1 or warmup < 0 or not encoder_lr > 0:
         raise ValueError("refit_scorer: steps and scenes_per_step must be >= 1, warmup >= 0, encoder_lr > 0")
+    weight = component_weight_vector(component_weights)
     tc = TrainConfig()
     scorer = model.scorer
     feats = scene_features(model, scenes)
@@ -106,7 +111,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
         """The trajectory part at the scorer lr; the ViT at encoder_lr after a linear warm-up."""
         return [tc.scorer_lr] + ([encoder_lr * min(1.0, (step + 1) / max(warmup, 1))] if train_encoder else [])
 
-    objective = ScorerObjective(scorer)
+    objective = ScorerObjective(scorer, weight)
     flat_scene = torch.arange(n).repeat_interleave(k)
     flat_traj, flat_target = traj.reshape(n * k, *traj.shape[2:]), target.reshape(n * k, -1)
 
@@ -114,7 +119,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
         if train_encoder:  # every candidate of scenes_per_step scenes, on their ViT features
             idx = torch.randint(0, n, (scenes_per_step,), generator=generator)
             logits = scorer.score_logits(scorer.image_feature(images[idx]), traj[idx])
-            return F.binary_cross_entropy_with_logits(logits, target[idx]), {}
+            return scorer_bce(logits, target[idx], weight), {}
         rows = torch.randint(0, n * k, (tc.scorer_batch,), generator=generator)
         return objective(feats.scorer_feature[flat_scene[rows]], flat_traj[rows], flat_target[rows]), {}
 
@@ -122,6 +127,8 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
                 "batch": scenes_per_step * k if train_encoder else tc.scorer_batch, "train_encoder": train_encoder}
     if train_encoder:
         settings.update({"encoder_lr": encoder_lr, "scenes_per_step": scenes_per_step, "warmup": warmup})
+    if component_weights:  # only when set, so resume points written before the option stay valid
+        settings["component_weights"] = {name: float(component_weights.get(name, 1.0)) for name in COMPONENTS}
     before = pool_loss()
     for p in params.values():
         p.requires_grad_(True)

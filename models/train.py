@@ -318,16 +318,40 @@ class ActorObjective(nn.Module):
                             for i, head in enumerate(self.heads)])
 
 
-class ScorerObjective(nn.Module):
-    """Soft-label BCE-with-logits of the scorer's trajectory part on detached candidates (DDP-wrappable)."""
+def component_weight_vector(weights: dict[str, float] | None) -> torch.Tensor | None:
+    """float32 [6] (COMPONENTS order) of per-component BCE weights, scaled to mean 1 so the loss keeps its
+    size; components not named weigh 1 before the scaling. None or {} -> None (the plain mean BCE).
+    Names outside COMPONENTS and weights that are not finite and > 0 are refused."""
+    if not weights:
+        return None
+    unknown = sorted(set(weights) - set(COMPONENTS))
+    if unknown:
+        raise ValueError(f"scorer component weight: unknown component(s) {unknown}; known: {list(COMPONENTS)}")
+    bad = {k: v for k, v in weights.items() if not (math.isfinite(v) and v > 0)}
+    if bad:
+        raise ValueError(f"scorer component weight: weights must be finite and > 0, got {bad}")
+    w = torch.tensor([float(weights.get(name, 1.0)) for name in COMPONENTS], dtype=torch.float32)
+    return w / w.mean()
 
-    def __init__(self, scorer: nn.Module):
+
+def scorer_bce(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Soft-label BCE-with-logits over [.., 6] component logits, each component weighted by `weight` [6]
+    (component_weight_vector; None: the plain mean)."""
+    return F.binary_cross_entropy_with_logits(logits, target, weight=weight)
+
+
+class ScorerObjective(nn.Module):
+    """Soft-label BCE-with-logits of the scorer's trajectory part on detached candidates (DDP-wrappable);
+    `weight` [6] weighs the components (scorer_bce)."""
+
+    def __init__(self, scorer: nn.Module, weight: torch.Tensor | None = None):
         super().__init__()
         self.scorer = scorer
+        self.weight = weight
 
     def forward(self, feature, traj, target) -> torch.Tensor:
         logits = self.scorer.score_logits(feature, traj[:, None])[:, 0]
-        return F.binary_cross_entropy_with_logits(logits, target)
+        return scorer_bce(logits, target, self.weight)
 
 
 def draw_actor_noise(model: AdaptiveWAM, b: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

@@ -92,6 +92,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "images; without it only the trajectory MLP and component heads move")
     parser.add_argument("--encoder-lr", type=float, default=3e-4, metavar="LR",
                         help="scorer with --train-scorer-encoder: the ViT's peak learning rate (default: 3e-4)")
+    parser.add_argument("--scorer-component-weight", action="append", default=None, metavar="NAME=W",
+                        help="--stage scorer: weigh component NAME (nc, dac, ddc, ttc, ep, comf) by W in the refit's "
+                             "BCE; repeatable; the weights are scaled to mean 1 (default: all 1)")
     parser.add_argument("--feature-noise", type=float, default=None, metavar="F",
                         help="heads: Gaussian noise on the frozen exit features, F x each exit's feature std "
                              "(default: TrainConfig.feature_noise); --stage probe: std of the noise on the standardised "
@@ -149,6 +152,9 @@ def _check(args) -> None:
         raise ValueError(f"--encoder-lr must be > 0, got {args.encoder_lr}")
     if args.train_scorer_encoder and args.stage != "scorer":
         raise ValueError("--train-scorer-encoder belongs to --stage scorer")
+    if args.scorer_component_weight and args.stage != "scorer":
+        raise ValueError("--scorer-component-weight belongs to --stage scorer")
+    component_weights(args)  # refused here, before any scene is read
     if args.video_weight is not None and not args.video_weight >= 0:
         raise ValueError(f"--video-weight must be >= 0, got {args.video_weight}")
     if args.layout_weight is not None and not args.layout_weight >= 0:
@@ -373,6 +379,29 @@ def start_identity(model, scenes) -> str:
     return f"start {state_dict_sha256(state, set(state))}|scenes {ids}"
 
 
+def component_weights(args) -> dict[str, float] | None:
+    """--scorer-component-weight NAME=W ... as {NAME: W} (None when not given); checked by
+    models.train.component_weight_vector (known names, finite W > 0); a name given twice is refused."""
+    from models.train import component_weight_vector
+
+    if not args.scorer_component_weight:
+        return None
+    weights = {}
+    for item in args.scorer_component_weight:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or number is None:
+            raise ValueError(f"--scorer-component-weight wants NAME=W (e.g. ep=5), got {item!r}")
+        if name in weights:
+            raise ValueError(f"--scorer-component-weight: {name!r} given twice")
+        weights[name] = number
+    component_weight_vector(weights)
+    return weights
+
+
 def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
     """--stage scorer: models.scorer_fit.refit_scorer on the first --head-sample-scenes training scenes, then
     the val table (with the val scenes' image features recomputed when the ViT trained); writes an overlay
@@ -396,7 +425,7 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
         state_path(args.out), refit_scorer, model, scenes, args.final_scorer_steps, args.seed, progress,
         train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr, state_file=state_path(args.out),
         save_every=args.save_every, stop_after=args.stop_after, stop_file=stop_file_path(args.out),
-        resume_key=start_identity(model, scenes))
+        resume_key=start_identity(model, scenes), component_weights=component_weights(args))
     if code is not None:
         return code
     if refit["steps_done"] < args.final_scorer_steps:

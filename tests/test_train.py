@@ -303,6 +303,39 @@ def test_scorer_stage_refits_only_the_scorer_trajectory_part(tmp_path):
     assert not (tmp_path / "n.safetensors").exists()
 
 
+def test_scorer_component_weights_weigh_the_refit_bce_and_belong_to_its_resume_identity(tmp_path):
+    """--scorer-component-weight's loss: the per-component BCE weighted by weights scaled to mean 1 (plain
+    BCE without them); the refit records the full weight table, and a resume point written under one table
+    refuses another; bad tables are refused by name."""
+    from models.config import COMPONENTS
+    from models.scorer_fit import refit_scorer
+    from models.train import component_weight_vector, scorer_bce
+    from models.train_state import TrainStateError
+
+    w = component_weight_vector({"ep": 7.0})
+    assert w.mean().item() == pytest.approx(1.0) and w[COMPONENTS.index("ep")] == pytest.approx(7 * w[0])
+    assert component_weight_vector(None) is None and component_weight_vector({}) is None
+    gen = torch.Generator().manual_seed(0)
+    logits, target = torch.randn(5, 6, generator=gen), torch.rand(5, 6, generator=gen)
+    log_sigmoid = torch.nn.functional.logsigmoid
+    per_element = -(target * log_sigmoid(logits) + (1 - target) * log_sigmoid(-logits))
+    assert scorer_bce(logits, target, w).item() == pytest.approx((per_element * w).mean().item(), rel=1e-5)
+    assert scorer_bce(logits, target).item() == pytest.approx(per_element.mean().item(), rel=1e-5)
+    for bad, message in (({"speed": 2.0}, "unknown component"), ({"ep": 0.0}, "finite and > 0"),
+                         ({"ep": float("inf")}, "finite and > 0")):
+        with pytest.raises(ValueError, match=message):
+            component_weight_vector(bad)
+
+    scenes = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[:2]]
+    state = tmp_path / "refit.state.pt"
+    part = refit_scorer(load_checkpoint(default_checkpoint_path()), scenes, 3, 0, state_file=state, save_every=1,
+                        stop_after=1, component_weights={"ep": 5.0})
+    assert part["steps_done"] == 1 and part["component_weights"] == {n: (5.0 if n == "ep" else 1.0) for n in COMPONENTS}
+    with pytest.raises(TrainStateError, match="another config"):
+        refit_scorer(load_checkpoint(default_checkpoint_path()), scenes, 3, 0, state_file=state,
+                     component_weights={"ep": 2.0})
+
+
 def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
     """--train-scorer-encoder: scorer.encoder.* moves too (and only the scorer moves); the val table is
     computed on the trained ViT's image features, not on the stale ones of --init (its per-exit mean Q is
