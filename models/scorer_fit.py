@@ -24,7 +24,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.config import COMPONENTS
 from models.scorer import TrajectoryScorer
 
 
@@ -79,7 +78,8 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     call again continues it. Its config holds `resume_key` (the caller's identity of the starting weights and
     scenes) and every setting, so another start is refused rather than mixed. The candidate table is
     rebuilt on resume: it depends only on the heads, the scenes and `seed`, none of which the refit moves."""
-    from models.train import ScorerObjective, TrainConfig, component_weight_vector, scene_features, scorer_bce
+    from models.train import (ScorerObjective, TrainConfig, component_weight_table, component_weight_vector,
+                              scene_features, scorer_bce)
     from models.train_state import run_loop
 
     if steps < 1 or scenes_per_step < 1 or warmup < 0 or not encoder_lr > 0:
@@ -128,7 +128,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     if train_encoder:
         settings.update({"encoder_lr": encoder_lr, "scenes_per_step": scenes_per_step, "warmup": warmup})
     if component_weights:  # only when set, so resume points written before the option stay valid
-        settings["component_weights"] = {name: float(component_weights.get(name, 1.0)) for name in COMPONENTS}
+        settings["component_weights"] = component_weight_table(component_weights)
     before = pool_loss()
     for p in params.values():
         p.requires_grad_(True)

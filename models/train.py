@@ -318,10 +318,10 @@ class ActorObjective(nn.Module):
                             for i, head in enumerate(self.heads)])
 
 
-def component_weight_vector(weights: dict[str, float] | None) -> torch.Tensor | None:
-    """float32 [6] (COMPONENTS order) of per-component BCE weights, scaled to mean 1 so the loss keeps its
-    size; components not named weigh 1 before the scaling. None or {} -> None (the plain mean BCE).
-    Names outside COMPONENTS and weights that are not finite and > 0 are refused."""
+def component_weight_table(weights: dict[str, float] | None) -> dict[str, float] | None:
+    """The full per-component weight table {name: w} in COMPONENTS order, components not named weighing 1
+    (what a record holds). None or {} -> None. Names outside COMPONENTS and weights that are not finite
+    and > 0 are refused."""
     if not weights:
         return None
     unknown = sorted(set(weights) - set(COMPONENTS))
@@ -330,7 +330,16 @@ def component_weight_vector(weights: dict[str, float] | None) -> torch.Tensor | 
     bad = {k: v for k, v in weights.items() if not (math.isfinite(v) and v > 0)}
     if bad:
         raise ValueError(f"scorer component weight: weights must be finite and > 0, got {bad}")
-    w = torch.tensor([float(weights.get(name, 1.0)) for name in COMPONENTS], dtype=torch.float32)
+    return {name: float(weights.get(name, 1.0)) for name in COMPONENTS}
+
+
+def component_weight_vector(weights: dict[str, float] | None) -> torch.Tensor | None:
+    """float32 [6] (COMPONENTS order) of component_weight_table's weights scaled to mean 1, so the loss
+    keeps its size. None or {} -> None (the plain mean BCE)."""
+    table = component_weight_table(weights)
+    if table is None:
+        return None
+    w = torch.tensor(list(table.values()), dtype=torch.float32)
     return w / w.mean()
 
 

@@ -381,8 +381,8 @@ def start_identity(model, scenes) -> str:
 
 def component_weights(args) -> dict[str, float] | None:
     """--scorer-component-weight NAME=W ... as {NAME: W} (None when not given); checked by
-    models.train.component_weight_vector (known names, finite W > 0); a name given twice is refused."""
-    from models.train import component_weight_vector
+    models.train.component_weight_table (known names, finite W > 0); a name given twice is refused."""
+    from models.train import component_weight_table
 
     if not args.scorer_component_weight:
         return None
@@ -398,7 +398,7 @@ def component_weights(args) -> dict[str, float] | None:
         if name in weights:
             raise ValueError(f"--scorer-component-weight: {name!r} given twice")
         weights[name] = number
-    component_weight_vector(weights)
+    component_weight_table(weights)
     return weights
 
 
