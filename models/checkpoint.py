@@ -227,3 +227,40 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     else:
         model.load_state_dict(tensors, strict=True)
     return model.to(device).eval()
+
+
+def overlay_base(path: str | os.PathLike, default: str) -> str:
+    """The base spec of the overlay checkpoint at `path` ("random-init:PRESET:SEED"), or `default` for a full
+    checkpoint: the base a stage continuing from `path` writes its overlay on."""
+    base = read_header_metadata(path)[2].get("base")
+    return base if isinstance(base, str) else default
+
+
+def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str = "heads.",
+                      default_base: str = "random-init:tiny:0") -> tuple[AdaptiveWAM, str, list[str]]:
+    """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
+    the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
+    are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
+    a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
+    spec, the carried keys). Refuses (CheckpointError) a preset that differs elsewhere, naming the fields."""
+    import dataclasses
+
+    from models.config import PRESETS
+    path = Path(path)
+    if preset_name not in PRESETS:
+        raise CheckpointError(f"unknown preset '{preset_name}'; known: {', '.join(PRESETS)}")
+    old_cfg, table, _ = read_header_metadata(path)
+    seed = parse_random_init(overlay_base(path, default_base))[1]
+    base = f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
+    same_head = dataclasses.replace(preset(preset_name), head=old_cfg.head, name=old_cfg.name)
+    if same_head != old_cfg:
+        fields = [f.name for f in dataclasses.fields(old_cfg)
+                  if getattr(same_head, f.name) != getattr(old_cfg, f.name)]
+        raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
+                              f"('{old_cfg.name}') in {', '.join(fields)}, not only in head; it cannot carry "
+                              "the checkpoint's tensors")
+    carried = sorted(k for k in table if not k.startswith(replaced_prefix))
+    model = random_init_model(preset_name, seed)  # built only once the configs agree (a 5B preset is 20 GB)
+    state = load_checkpoint(path).state_dict()
+    model.load_state_dict({k: state[k] for k in carried}, strict=False)
+    return model.eval(), base, carried

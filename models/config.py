@@ -390,7 +390,21 @@ def wan22_real_width(num_layers: int = 30, exits: tuple[int, ...] = (5, 9, 15, 1
         head=head or real.head, scorer=scorer or real.scorer)
 
 
-PRESETS = {"tiny": tiny, "wan2.2-ti2v-5b": wan22_ti2v_5b, "wan2.2-ti2v-5b-standin": wan22_real_width}
+def tiny_road() -> AWAMConfig:
+    """The tiny preset with the road-prior heads (models/default/README.md, "The road prior in a tenth of
+    the box"): every head's prior is the ego-status MLP given a road readout of its own exit tokens
+    (target "road-mlp-residual"), the DiT corrects it within a tenth of the constant-velocity residual box
+    (x -4.2 ... 1.8 m, y +-2.5 m, heading +-0.18 rad), and DDIM starts at a quarter of the plan noise. Every
+    other part is the tiny preset's, so a tiny world model carries over (`awam train --stage heads --preset
+    tiny-road --init WORLD`)."""
+    base = tiny()
+    return dataclasses.replace(base, name="tiny-road", head=dataclasses.replace(
+        base.head, target="road-mlp-residual", prior_residual_min=(-4.2, -2.5, -0.18),
+        prior_residual_range=(6.0, 5.0, 0.36), start_noise_scale=0.25))
+
+
+PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "wan2.2-ti2v-5b": wan22_ti2v_5b,
+           "wan2.2-ti2v-5b-standin": wan22_real_width}
 
 
 def preset(name: str) -> AWAMConfig:

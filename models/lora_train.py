@@ -280,8 +280,8 @@ def run_lora_stage(args) -> int:
     """The `awam train --stage lora` command (arguments of models/train_cli.py)."""
     import datetime
 
-    from models.checkpoint import (CheckpointError, load_checkpoint, read_header_metadata, save_overlay_checkpoint,
-                                   state_dict_sha256)
+    from models.checkpoint import (CheckpointError, load_checkpoint, overlay_base, read_header_metadata,
+                                   save_overlay_checkpoint, state_dict_sha256)
     from models.lora import add_lora, merge_lora, save_adapter_dir
     from models.stage_cli import overlap_message, run_resumable, scene_summary, stop_file_path
     from models.train import DEFAULT_BASE, format_metrics, scene_features, trainable_keys, validate
@@ -300,6 +300,7 @@ def run_lora_stage(args) -> int:
     try:
         init_keys = sorted(read_header_metadata(args.init)[1])
         model = load_checkpoint(args.init)
+        base = overlay_base(args.init, DEFAULT_BASE)  # the random-init base the written overlays sit on
         if not any(k.startswith("heads.") for k in init_keys) or not any(k.startswith("backbone.") for k in init_keys):
             raise ValueError(f"--init {args.init}: holds no trained world model and heads (backbone.*, heads.*)")
         cfg = lora_stage_config(model.cfg.name, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
@@ -345,14 +346,14 @@ def run_lora_stage(args) -> int:
     metrics = validate(model, scene_features(model, val, progress), val)
     metrics["video"] = {"before": video_before, "after": validation_loss(model, val_video, model.cfg.noise)}
     keys = set(init_keys) | set(trainable_keys(model))
-    merged_path = save_overlay_checkpoint(model, DEFAULT_BASE, keys | {k for k in model.state_dict()
+    merged_path = save_overlay_checkpoint(model, base, keys | {k for k in model.state_dict()
                                                                        if k.startswith("backbone.")}, paths["checkpoint"])
     unmerged = load_checkpoint(args.init)  # --init's backbone, the trained heads and scorer
     unmerged.load_state_dict({k: v for k, v in model.state_dict().items() if k in set(trainable_keys(model))},
                              strict=False)
-    save_overlay_checkpoint(unmerged, DEFAULT_BASE, keys, paths["unmerged"])
+    save_overlay_checkpoint(unmerged, base, keys, paths["unmerged"])
     record = {
-        "stage": "lora", "command": command_line(), "base": DEFAULT_BASE, "init": args.init,
+        "stage": "lora", "command": command_line(), "base": base, "init": args.init,
         "init_state_sha256": run_config["init_sha256"], "steps_done": done, "complete": done == cfg.steps,
         "train_scenes": summary(args.scenes, train),
         "val_scenes": {**summary(args.val, val), "from": args.val_from},

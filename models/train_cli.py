@@ -65,6 +65,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="heads: the base to train on (e.g. the video stage's world model; default "
                              "random-init:tiny:0); grpo/eval/lora: the imitation checkpoint; video: the autoencoder "
                              "stage's checkpoint")
+    parser.add_argument("--preset", metavar="NAME", default=None,
+                        help="--stage heads: carry --init onto the random-init base of this preset before training "
+                             "its heads, e.g. tiny-road (the road-prior heads) for a tiny world model; the preset "
+                             "may differ from --init's config in its head only; --init's heads are not carried")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--val-from", type=int, default=0, metavar="I",
@@ -142,6 +146,8 @@ def _check(args) -> None:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
     if args.stage in ("grpo", "eval", "scorer", "lora") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
+    if args.preset is not None and (args.stage != "heads" or not args.init):
+        raise ValueError("--preset belongs to --stage heads with --init CKPT (it carries --init onto that preset)")
     if args.latent_noise < 0 or (args.guidance is not None and not args.guidance >= 0):
         raise ValueError("--latent-noise and --guidance must be >= 0")
     if args.val_from < 0:
@@ -204,7 +210,9 @@ def run(args) -> int:
 
     import torch
 
-    from models.checkpoint import parse_random_init, random_init_model, save_overlay_checkpoint
+    from models.checkpoint import (CheckpointError, load_checkpoint, overlay_base, parse_random_init,
+                                   random_init_model, read_header_metadata, rebase_checkpoint,
+                                   save_overlay_checkpoint, state_dict_sha256)
     from models.train import (DEFAULT_BASE, StepLog, TrainConfig, cached_scene_features, format_metrics, train,
                               trainable_keys, validate)
     from scenes.io import SceneFileError
@@ -220,7 +228,6 @@ def run(args) -> int:
         import torch.distributed as dist
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if args.stage == "scorer":  # refuse before loading scenes
-        from models.checkpoint import CheckpointError, read_header_metadata
         try:
             heads = any(k.startswith("heads.") for k in read_header_metadata(args.init)[1])
         except (CheckpointError, OSError) as exc:
@@ -248,22 +255,28 @@ def run(args) -> int:
     if args.stage == "ego-mlp":
         return _run_ego_mlp(args, ego_mlp, ego_cfg, train_scenes, val_scenes, baselines, start)
     init_keys: list[str] = []  # tensors of --init that the written overlay must carry on
+    base = DEFAULT_BASE  # the random-init base the written overlay sits on
     if args.init:
-        from models.checkpoint import CheckpointError, load_checkpoint, read_header_metadata, state_dict_sha256
         try:
-            model = load_checkpoint(args.init)
-            init_keys = sorted(read_header_metadata(args.init)[1])
+            if args.preset:
+                model, base, init_keys = rebase_checkpoint(args.init, args.preset, default_base=DEFAULT_BASE)
+                print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; "
+                      "heads from its random init", flush=True)
+            else:
+                model = load_checkpoint(args.init)
+                init_keys = sorted(read_header_metadata(args.init)[1])
+                base = overlay_base(args.init, DEFAULT_BASE)
         except CheckpointError as exc:
             print(f"awam train: {exc}", file=sys.stderr)
             return 2
         state = model.state_dict()  # the features depend on the frozen tensors only, not on heads or scorer heads
-        feature_base = f"{DEFAULT_BASE}+{state_dict_sha256(state, set(state) - set(trainable_keys(model)))}"
+        feature_base = f"{base}+{state_dict_sha256(state, set(state) - set(trainable_keys(model)))}"
     else:
         model = random_init_model(*parse_random_init(DEFAULT_BASE))
         feature_base = DEFAULT_BASE
     cache = (lambda name: str(Path(args.feature_cache) / f"{name}.safetensors")) if args.feature_cache else (lambda name: None)
     if args.stage == "scorer":
-        return _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines,
+        return _run_scorer(args, model, base, init_keys, train_scenes, val_scenes, baselines,
                            cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress,
                                                  feature_base), start)
     if args.stage == "eval":
@@ -330,10 +343,11 @@ def run(args) -> int:
         if rank != 0:  # every rank holds the same weights; rank 0 validates and writes
             return 0
     metrics = validate(model, val_feats, val_scenes, baselines)
-    out = save_overlay_checkpoint(model, DEFAULT_BASE, sorted(set(trainable_keys(model)) | set(init_keys)), args.out)
+    out = save_overlay_checkpoint(model, base, sorted(set(trainable_keys(model)) | set(init_keys)), args.out)
     record = {
         "command": "awam train " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["train"] else " ".join(sys.argv),
-        "base": DEFAULT_BASE,
+        "base": base,
+        **({"preset": args.preset} if args.preset else {}),
         "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes),
                          "seeds": sorted({int(s.meta.get("base_seed", -1)) for s in train_scenes} - {-1}),
                          "split": sorted({s.split for s in train_scenes})},
@@ -402,7 +416,7 @@ def component_weights(args) -> dict[str, float] | None:
     return weights
 
 
-def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
+def _run_scorer(args, model, base, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
     """--stage scorer: models.scorer_fit.refit_scorer on the first --head-sample-scenes training scenes, then
     the val table (with the val scenes' image features recomputed when the ViT trained); writes an overlay
     with every tensor --init carried plus the ones the refit moved (scorer.traj_mlp.* / scorer.heads.*, and
@@ -414,7 +428,7 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
     from models.scorer_fit import image_features, refit_scorer, scorer_images
     from models.stage_cli import run_resumable, stop_file_path
     from models.train_state import state_path
-    from models.train import DEFAULT_BASE, format_metrics, validate
+    from models.train import format_metrics, validate
     from scenes.progress import progress
 
     if args.final_scorer_steps < 1:
@@ -438,7 +452,7 @@ def _run_scorer(args, model, init_keys, train_scenes, val_scenes, baselines, val
         val_feats = dataclasses.replace(val_feats, scorer_feature=image_features(model.scorer, scorer_images(model, val_scenes)))
         keys |= {k for k in model.state_dict() if k.startswith("scorer.encoder.")}
     metrics = validate(model, val_feats, val_scenes, baselines)
-    out = save_overlay_checkpoint(model, DEFAULT_BASE, sorted(keys), args.out)
+    out = save_overlay_checkpoint(model, base, sorted(keys), args.out)
     record = {"stage": "scorer", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
               "scorer": refit, "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
               "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},

@@ -112,3 +112,38 @@ def test_refuses_truncated_garbage_and_absent_files(saved, tmp_path):
         assert bad.name in str(info.value)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "absent.safetensors")
+
+
+def test_rebase_carries_everything_but_the_heads_onto_another_presets_base(tmp_path):
+    """`awam train --stage heads --preset tiny-road --init WORLD`: the world model's tensors come over bit for
+    bit, the heads are the new base's random init, and the result saves as an overlay of the new base."""
+    from models.checkpoint import (overlay_base, random_init_model, rebase_checkpoint, save_overlay_checkpoint)
+    world = random_init_model("tiny", 0)
+    state = world.state_dict()
+    trained = ["backbone.blocks.3.self_attn.q.weight"] + [k for k in state if k.startswith("heads.0.")][:2]
+    with torch.no_grad():
+        for key in trained:  # a trained backbone tensor, and trained heads that must not come over
+            state[key].add_(0.5)
+    path = save_overlay_checkpoint(world, "random-init:tiny:0", trained, tmp_path / "world.safetensors")
+    assert overlay_base(path, "random-init:tiny:0") == "random-init:tiny:0"
+
+    model, base, carried = rebase_checkpoint(path, "tiny-road")
+    assert base == "random-init:tiny-road:0" and model.cfg.name == "tiny-road"
+    assert model.cfg.head.target == "road-mlp-residual" and model.cfg.head.start_noise_scale == 0.25
+    assert carried == ["backbone.blocks.3.self_attn.q.weight"]  # heads.* are never carried
+    assert torch.equal(model.state_dict()[carried[0]], world.state_dict()[carried[0]])
+    fresh = random_init_model("tiny-road", 0).state_dict()
+    assert all(torch.equal(v, fresh[k]) for k, v in model.state_dict().items() if k.startswith("heads."))
+    out = save_overlay_checkpoint(model, base, carried, tmp_path / "road.safetensors")
+    assert overlay_base(out, "random-init:tiny:0") == base
+    again = load_checkpoint(out)
+    assert again.cfg == model.cfg and torch.equal(again.state_dict()[carried[0]], model.state_dict()[carried[0]])
+
+
+def test_rebase_refuses_a_preset_that_differs_beyond_the_head_and_an_unknown_one(saved, tmp_path):
+    from models.checkpoint import rebase_checkpoint
+    _, path = saved
+    with pytest.raises(CheckpointError, match="differs from the checkpoint's config .* in backbone, camera"):
+        rebase_checkpoint(path, "wan2.2-ti2v-5b")  # refused from the configs alone: nothing 5B is built
+    with pytest.raises(CheckpointError, match="unknown preset 'tiny-rod'"):
+        rebase_checkpoint(path, "tiny-rod")

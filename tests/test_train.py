@@ -198,6 +198,10 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
     bad_steps = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--steps", "0"],
                                capture_output=True, text=True, cwd=ROOT)
     assert bad_steps.returncode == 2 and "--steps must be >= 1" in bad_steps.stderr
+    for extra in (["--preset", "tiny-road"], ["--stage", "eval", "--init", "x.safetensors", "--preset", "tiny-road"]):
+        bad_preset = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors")] + extra,
+                                    capture_output=True, text=True, cwd=ROOT)
+        assert bad_preset.returncode == 2 and "--preset belongs to --stage heads with --init" in bad_preset.stderr
     assert not (tmp_path / "m.safetensors").exists()
 
 
