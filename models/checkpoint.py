@@ -236,22 +236,17 @@ def overlay_base(path: str | os.PathLike, default: str) -> str:
     return base if isinstance(base, str) else default
 
 
-def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str = "heads.",
-                      default_base: str = "random-init:tiny:0") -> tuple[AdaptiveWAM, str, list[str]]:
-    """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
-    the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
-    are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
-    a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
-    spec, the carried keys). Refuses (CheckpointError) a preset that differs elsewhere, naming the fields."""
+def check_rebase(path: str | os.PathLike, preset_name: str, default_base: str = "random-init:tiny:0") -> str:
+    """Refuse (CheckpointError), from the header and the configs alone, a rebase of the checkpoint at `path`
+    onto `preset_name` that `rebase_checkpoint` would refuse; return the new base spec."""
     import dataclasses
 
     from models.config import PRESETS
     path = Path(path)
     if preset_name not in PRESETS:
         raise CheckpointError(f"unknown preset '{preset_name}'; known: {', '.join(PRESETS)}")
-    old_cfg, table, _ = read_header_metadata(path)
+    old_cfg = read_header(path)[0]
     seed = parse_random_init(overlay_base(path, default_base))[1]
-    base = f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
     same_head = dataclasses.replace(preset(preset_name), head=old_cfg.head, name=old_cfg.name)
     if same_head != old_cfg:
         fields = [f.name for f in dataclasses.fields(old_cfg)
@@ -259,8 +254,20 @@ def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix
         raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
                               f"('{old_cfg.name}') in {', '.join(fields)}, not only in head; it cannot carry "
                               "the checkpoint's tensors")
-    carried = sorted(k for k in table if not k.startswith(replaced_prefix))
-    model = random_init_model(preset_name, seed)  # built only once the configs agree (a 5B preset is 20 GB)
+    return f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
+
+
+def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str = "heads.",
+                      default_base: str = "random-init:tiny:0") -> tuple[AdaptiveWAM, str, list[str]]:
+    """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
+    the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
+    are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
+    a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
+    spec, the carried keys). Refuses (CheckpointError, `check_rebase`) a preset that differs elsewhere,
+    naming the fields, before anything is built."""
+    base = check_rebase(path, preset_name, default_base)
+    carried = sorted(k for k in read_header(path)[1] if not k.startswith(replaced_prefix))
+    model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)
     state = load_checkpoint(path).state_dict()
     model.load_state_dict({k: state[k] for k in carried}, strict=False)
     return model.eval(), base, carried

@@ -210,7 +210,7 @@ def run(args) -> int:
 
     import torch
 
-    from models.checkpoint import (CheckpointError, load_checkpoint, overlay_base, parse_random_init,
+    from models.checkpoint import (CheckpointError, check_rebase, load_checkpoint, overlay_base, parse_random_init,
                                    random_init_model, read_header_metadata, rebase_checkpoint,
                                    save_overlay_checkpoint, state_dict_sha256)
     from models.train import (DEFAULT_BASE, StepLog, TrainConfig, cached_scene_features, format_metrics, train,
@@ -227,6 +227,12 @@ def run(args) -> int:
             return 2
         import torch.distributed as dist
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if args.preset:  # refuse a preset that cannot carry --init before loading scenes
+        try:
+            check_rebase(args.init, args.preset, DEFAULT_BASE)
+        except (CheckpointError, OSError) as exc:
+            print(f"awam train: {exc}", file=sys.stderr)
+            return 2
     if args.stage == "scorer":  # refuse before loading scenes
         try:
             heads = any(k.startswith("heads.") for k in read_header_metadata(args.init)[1])

@@ -202,6 +202,10 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
         bad_preset = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors")] + extra,
                                     capture_output=True, text=True, cwd=ROOT)
         assert bad_preset.returncode == 2 and "--preset belongs to --stage heads with --init" in bad_preset.stderr
+    wrong_preset = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--init", str(default_checkpoint_path()),
+                                         "--preset", "wan2.2-ti2v-5b"], capture_output=True, text=True, cwd=ROOT)
+    assert wrong_preset.returncode == 2 and "in backbone, camera" in wrong_preset.stderr
+    assert "load train" not in wrong_preset.stderr  # refused from the headers, before any scene is read
     assert not (tmp_path / "m.safetensors").exists()
 
 
