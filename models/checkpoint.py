@@ -229,25 +229,28 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     return model.to(device).eval()
 
 
-def overlay_base(path: str | os.PathLike, default: str) -> str:
+def overlay_base(path: str | os.PathLike, default: str | None) -> str | None:
     """The base spec of the overlay checkpoint at `path` ("random-init:PRESET:SEED"), or `default` for a full
     checkpoint: the base a stage continuing from `path` writes its overlay on."""
     base = read_header_metadata(path)[2].get("base")
     return base if isinstance(base, str) else default
 
 
-def check_rebase(path: str | os.PathLike, preset_name: str, default_base: str = "random-init:tiny:0") -> str:
+def check_rebase(path: str | os.PathLike, preset_name: str) -> str:
     """Refuse (CheckpointError), from the header and the configs alone, a rebase of the checkpoint at `path`
-    onto `preset_name` that `rebase_checkpoint` would refuse; return the new base spec."""
+    onto `preset_name` that `rebase_checkpoint` would refuse; return the new base spec (the seed of the
+    checkpoint's own base, 0 for a full checkpoint)."""
     import dataclasses
 
-    from models.config import PRESETS
     path = Path(path)
-    if preset_name not in PRESETS:
-        raise CheckpointError(f"unknown preset '{preset_name}'; known: {', '.join(PRESETS)}")
+    try:
+        target = preset(preset_name)
+    except ValueError as exc:  # an unknown preset, named with the known ones
+        raise CheckpointError(str(exc)) from None
     old_cfg = read_header(path)[0]
-    seed = parse_random_init(overlay_base(path, default_base))[1]
-    same_head = dataclasses.replace(preset(preset_name), head=old_cfg.head, name=old_cfg.name)
+    old_base = overlay_base(path, None)
+    seed = parse_random_init(old_base)[1] if old_base else 0
+    same_head = dataclasses.replace(target, head=old_cfg.head, name=old_cfg.name)
     if same_head != old_cfg:
         fields = [f.name for f in dataclasses.fields(old_cfg)
                   if getattr(same_head, f.name) != getattr(old_cfg, f.name)]
@@ -257,15 +260,15 @@ def check_rebase(path: str | os.PathLike, preset_name: str, default_base: str = 
     return f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
 
 
-def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str = "heads.",
-                      default_base: str = "random-init:tiny:0") -> tuple[AdaptiveWAM, str, list[str]]:
+def rebase_checkpoint(path: str | os.PathLike, preset_name: str,
+                      replaced_prefix: str = "heads.") -> tuple[AdaptiveWAM, str, list[str]]:
     """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
     the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
     are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
     a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
     spec, the carried keys). Refuses (CheckpointError, `check_rebase`) a preset that differs elsewhere,
     naming the fields, before anything is built."""
-    base = check_rebase(path, preset_name, default_base)
+    base = check_rebase(path, preset_name)
     carried = sorted(k for k in read_header(path)[1] if not k.startswith(replaced_prefix))
     model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)
     state = load_checkpoint(path).state_dict()

@@ -42,8 +42,13 @@ PAPER_RANK, PAPER_ALPHA, PAPER_DROPOUT = 32, 64, 0.05
 
 def lora_config_for(preset_name: str) -> tuple[int, int, float]:
     """(rank, alpha, dropout): the paper's 32 / 64 / 0.05 for the real preset; 8 / 16 / 0.05 (same ratio)
-    for the 128-wide tiny backbone (presets tiny and tiny-road)."""
-    if preset_name in ("tiny", "tiny-road"):
+    for a preset on the 128-wide tiny backbone (tiny, tiny-road)."""
+    from models.config import preset, tiny
+    try:
+        tiny_backbone = preset(preset_name).backbone == tiny().backbone
+    except ValueError:  # a config of its own (awam export --model-config): the paper's adapter
+        tiny_backbone = False
+    if tiny_backbone:
         return 8, 16, PAPER_DROPOUT
     return PAPER_RANK, PAPER_ALPHA, PAPER_DROPOUT
 

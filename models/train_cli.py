@@ -229,7 +229,7 @@ def run(args) -> int:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if args.preset:  # refuse a preset that cannot carry --init before loading scenes
         try:
-            check_rebase(args.init, args.preset, DEFAULT_BASE)
+            check_rebase(args.init, args.preset)
         except (CheckpointError, OSError) as exc:
             print(f"awam train: {exc}", file=sys.stderr)
             return 2
@@ -265,7 +265,7 @@ def run(args) -> int:
     if args.init:
         try:
             if args.preset:
-                model, base, init_keys = rebase_checkpoint(args.init, args.preset, default_base=DEFAULT_BASE)
+                model, base, init_keys = rebase_checkpoint(args.init, args.preset)
                 print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; "
                       "heads from its random init", flush=True)
             else:
