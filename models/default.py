@@ -1,4 +1,4 @@
-"""Where the committed default model lives (an overlay checkpoint on random-init:tiny:0, models/default/)."""
+"""Where the committed default model lives (an overlay checkpoint on random-init:tiny-road:0, models/default/)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +15,7 @@ def default_checkpoint_path() -> Path:
 
 def default_record_path() -> Path:
     """models/default/training.json: command, data, steps, val metrics and date of the heads stage of the
-    default checkpoint. The stages after it keep their own records beside it: the decoder fine-tune the
-    last entry of world-model.json, the scorer refit scorer-refit.json, the RL stage grpo.json, and the
-    scorer refit with its ViT trained scorer-vit.json."""
+    default checkpoint (preset tiny-road, on the world model of world-model.json). The stages after it keep
+    their own records beside it: the two RL runs grpo.json and grpo-2.json (400 steps each, the second from
+    the first's output), and the last scorer refit, its ViT trained, scorer-vit.json."""
     return Path(__file__).resolve().parent / "default" / DEFAULT_RECORD_NAME

@@ -163,32 +163,30 @@ def test_committed_default_checkpoint_loads_and_is_small():
     assert path.is_file(), f"{path} is missing"
     assert path.stat().st_size < 48 * 2**20  # a few tens of MB at most in the repository
     _, table, metadata = read_header_metadata(path)
-    assert metadata["base"] == DEFAULT_BASE
+    assert metadata["base"] == "random-init:tiny-road:0"  # heads with the camera-informed road prior
     model = load_checkpoint(path)
-    assert model.cfg.name == "tiny" and set(table) <= set(model.state_dict())
+    assert model.cfg.name == "tiny-road" and set(table) <= set(model.state_dict())
     # the trained world model (backbone, text and image encoders) and the planner trained on it
     for prefix in ("backbone.blocks.29.", "text_encoder.", "image_encoder.decoder.", "heads.5.", "scorer.heads."):
         assert any(k.startswith(prefix) for k in table), prefix
     record = json.loads(default_record_path().read_text(encoding="utf-8"))
-    assert record["base"] == DEFAULT_BASE
+    assert record["stage"] == "heads" and record["base"] == metadata["base"] and record["preset"] == "tiny-road"
     assert set(record["val_metrics"]["per_exit"]) == {f"exit {l}" for l in model.cfg.exits}
-    # the decoder was fine-tuned after the heads stage (its own record, the last world-model entry); the
-    # file was then re-stamped with the current config, so the sizes differ by the config text only
+    # the world model's stages, the decoder fine-tune last (their own record)
     world = json.loads((path.parent / "world-model.json").read_text(encoding="utf-8"))
     assert world[-1]["train_config"]["decoder_only"] and world[-1]["stage"] == "autoencoder"
-    # then the scorer refit on the fitted plans and, last, RL on the heads (their own records)
-    refit = json.loads((path.parent / "scorer-refit.json").read_text(encoding="utf-8"))
-    assert refit["stage"] == "scorer" and refit["scorer"]["refit"] and refit["scorer"]["steps"] == 3000
-    rl = json.loads((path.parent / "grpo.json").read_text(encoding="utf-8"))
-    assert rl["stage"] == "grpo" and rl["train_config"]["steps"] == 400 and rl["train_config"]["group"] == 8
-    assert set(rl["val_metrics"]["per_exit"]) == set(rl["val_metrics_before_grpo"]["per_exit"])
-    # last, the scorer with its ViT trained on the RL heads' plans: the ViT is in the file, and the file
-    # is the heads-stage file plus it (the ViT's 0.53 M float32 parameters, give or take the header)
+    # then two runs of RL on the heads, the second from the first's output (their own records)
+    rl = [json.loads((path.parent / name).read_text(encoding="utf-8")) for name in ("grpo.json", "grpo-2.json")]
+    for run in rl:
+        assert run["stage"] == "grpo" and run["train_config"]["steps"] == 400 and run["train_config"]["group"] == 8
+        assert set(run["val_metrics"]["per_exit"]) == set(run["val_metrics_before_grpo"]["per_exit"])
+    assert rl[1]["val_metrics_before_grpo"] == rl[0]["val_metrics"]
+    # last, the scorer refit with its ViT trained on the RL heads' plans: the ViT is in the file; the heads
+    # stage carried the scorer in, so the refit replaced tensors and the file is the RL file's size
     vit = json.loads((path.parent / "scorer-vit.json").read_text(encoding="utf-8"))
     assert vit["stage"] == "scorer" and vit["scorer"]["train_encoder"] and vit["scorer"]["steps"] == 3000
     assert any(k.startswith("scorer.encoder.blocks.") for k in table)
-    vit_bytes = 4 * sum(model.state_dict()[k].numel() for k in table if k.startswith("scorer.encoder."))
-    assert abs(rl["checkpoint_bytes"] + vit_bytes - path.stat().st_size) < 2**16
+    assert rl[1]["checkpoint_bytes"] == vit["checkpoint_bytes"] == path.stat().st_size
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path):
