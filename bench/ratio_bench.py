@@ -127,9 +127,14 @@ def peak_rss(bundle_dir: str, threads: int, frames: int = 3, trust: dict | None 
               "print(int(hwm.split()[1]) * 1024)\n")
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # the probe runs in the repository root: paths relative to the caller's directory are resolved here
+    bundle_dir = str(Path(bundle_dir).resolve())
+    trust = dict(trust or {})
+    trust["trusted_keys"] = [str(Path(k).resolve()) if isinstance(k, (str, os.PathLike)) else k
+                             for k in trust.get("trusted_keys") or []]
 
     def run(arg: str) -> int:
-        trust_json = json.dumps({k: v for k, v in (trust or {}).items() if k in ("trusted_keys", "allow_unsigned")},
+        trust_json = json.dumps({k: v for k, v in trust.items() if k in ("trusted_keys", "allow_unsigned")},
                                 default=str)
         proc = subprocess.run([sys.executable, "-c", script, arg, str(threads), str(frames), trust_json],
                               capture_output=True,

@@ -43,6 +43,16 @@ def test_bench_times_both_planners_on_the_same_frames(tiny_bundle, tmp_path):
     assert "head@30" in full and "head@5" not in full  # full mode runs every segment, decodes the last exit only
 
 
+def test_peak_rss_probe_reads_a_bundle_named_relative_to_the_callers_directory(tiny_bundle, monkeypatch):
+    """The probe's process runs in the repository root; `awam bench B` from the bundle's parent must still
+    find B (it once failed there with 'B: not a bundle directory')."""
+    from bench.ratio_bench import peak_rss
+
+    monkeypatch.chdir(tiny_bundle.parent)
+    rss = peak_rss(tiny_bundle.name, threads=1, frames=1, trust={"allow_unsigned": True})
+    assert rss["planning_bytes"] > rss["imports_only_bytes"] > 0
+
+
 def test_bench_profile_is_stored_and_the_bundle_still_validates(tiny_bundle, tmp_path):
     from runtime.bundle import load_bundle
 
