@@ -130,8 +130,7 @@ def peak_rss(bundle_dir: str, threads: int, frames: int = 3, trust: dict | None 
     # the probe runs in the repository root: paths relative to the caller's directory are resolved here
     bundle_dir = str(Path(bundle_dir).resolve())
     trust = dict(trust or {})
-    trust["trusted_keys"] = [str(Path(k).resolve()) if isinstance(k, (str, os.PathLike)) else k
-                             for k in trust.get("trusted_keys") or []]
+    trust["trusted_keys"] = [str(Path(k).resolve()) for k in trust.get("trusted_keys") or []]  # paths (trust_kwargs)
 
     def run(arg: str) -> int:
         trust_json = json.dumps({k: v for k, v in trust.items() if k in ("trusted_keys", "allow_unsigned")},
