@@ -38,7 +38,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline-stat", default="p95", help="profile statistic the deadline predicts with")
     parser.add_argument("--grid", default="0:100:5", help="eta grid lo:hi:step added to every distinct Q (default 0:100:5)")
     parser.add_argument("--show-eta", default="70,80,90,95",
-                        help="eta rows shown in the printed table besides fixed exits and the chosen one")
+                        help="eta rows shown besides the fixed exits and the chosen one: comma-separated values "
+                             "(0-100 or inf), each replayed exactly, and 'bundle' for the eta the bundle holds now "
+                             "(how a calibrated eta does on new traces); also in --json as 'shown'")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (default 1000)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (and the cross-validation split seed)")
     cv = parser.add_mutually_exclusive_group()
@@ -83,6 +85,44 @@ def _navsim_files(items: list[str]) -> dict[int, str]:
     return out
 
 
+def _shown_etas(text: str, bundle) -> list[tuple[float, str]]:
+    """--show-eta -> [(eta, label)]: numbers in [0, 100] or 'inf', and 'bundle' = the manifest's eta now
+    (label 'bundle'; the manifest is read and checked the way calibration edits it)."""
+    from calibration.manifest_edit import load_manifest
+
+    out = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        if item.lower() == "bundle":
+            value = load_manifest(bundle).get("eta", {}).get("value")
+            if value is None:
+                raise ValueError(f"--show-eta bundle: {bundle} holds no eta yet (calibrate it first)")
+            out.append((float(value), "bundle"))
+            continue
+        try:
+            eta = float(item)
+        except ValueError:
+            raise ValueError(f"--show-eta: '{item}' is not a number, 'inf' or 'bundle'") from None
+        if math.isnan(eta) or not (0.0 <= eta <= 100.0 or math.isinf(eta) and eta > 0):
+            raise ValueError(f"--show-eta: {item} is outside [0, 100] (or inf)")
+        out.append((eta, ""))
+    return out
+
+
+def _shown_policies(scored, shown: list[tuple[float, str]]) -> list:
+    """Algorithm 1 replayed at each requested eta (any value, not only the table's candidates)."""
+    import dataclasses
+
+    from calibration.replay import replay_adaptive
+
+    policies = []
+    for eta, label in shown:
+        p = replay_adaptive(scored.trace, scored.scores, eta)
+        policies.append(dataclasses.replace(p, name=f"{p.name} ({label})") if label else p)
+    return policies
+
+
 def _choose_kwargs(args) -> dict:
     """The selection request of the command line (calibration.calibrate.choose's keywords)."""
     return {"budget_ms": args.budget_ms, "min_score": args.min_score, "risk": args.risk, "delta": args.delta,
@@ -94,7 +134,7 @@ def run(args) -> int:
     from calibration.latency import profile_from_trace, write_latency_profile
     from calibration.manifest_edit import ManifestError
     from calibration.navsim_csv import CsvError
-    from calibration.replay import candidate_etas
+    from calibration.replay import candidate_etas, policy_row
     from calibration.selection import NoFeasibleEta
     from calibration.traces import TraceError
 
@@ -105,13 +145,13 @@ def run(args) -> int:
                                    strict_csv=args.strict_csv, metric=args.metric)
         print(scored.report.format())
         table = build_table(scored, candidate_etas(scored.trace.q, _grid(args.grid)))
-        shown = [float(x) for x in args.show_eta.split(",") if x.strip()]
+        shown = _shown_policies(scored, _shown_etas(args.show_eta, args.bundle))
     except (ValueError, TraceError, CsvError, ManifestError, OSError) as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
     out = {"trace": args.traces, "trace_sha256": scored.trace.sha256, "metric": args.metric,
            "scores": scored.report.to_dict(),
-           "table": table.to_json()}
+           "table": table.to_json(), "shown": [policy_row(p, table.exits, table.by_block) for p in shown]}
     choice, err = None, None
     try:
         choice = choose(table, **_choose_kwargs(args), n_boot=args.bootstrap, seed=args.seed)
@@ -120,8 +160,9 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
-    extra = [choice.policy] if choice is not None and choice.policy.eta not in shown else []
-    print(table.text(shown, extra))
+    extra = shown + ([choice.policy] if choice is not None and choice.policy.eta not in {p.eta for p in shown}
+                     else [])
+    print(table.text([], extra))
     if choice is not None and choice.risk_tests:
         print("risk tests (fixed sequence, strictest first): " + ", ".join(
             f"{t.policy.name}: loss {100 * t.risk_hat:.3f} p={t.p_value:.3g}{'' if t.rejected else ' STOP'}"
@@ -140,7 +181,7 @@ def run(args) -> int:
         Path(args.plots).mkdir(parents=True, exist_ok=True)
         plot_frontier(Path(args.plots) / "frontier.png", table.fixed, table.adaptive, args.stat,
                       choice.policy if choice else None, args.budget_ms)
-        hist = [p for p in table.adaptive if p.eta in shown] + extra
+        hist = extra
         plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, hist or table.adaptive[-1:],
                              chosen=choice.policy if choice else None)
         print(f"wrote {Path(args.plots) / 'frontier.png'} and {Path(args.plots) / 'exit_histogram.png'}")

@@ -169,12 +169,13 @@ def policy_row(policy: Policy, exits: list[int], by_block: int) -> dict:
 def format_table(rows: list[dict], exits: list[int], by_block: int) -> str:
     """The paper's table as fixed-width text: one line per policy."""
     hist_head = " ".join(f"{'B' + str(e):>5}" for e in exits)
-    head = (f"{'policy':<22} {'score':>7} {'by B' + str(by_block):>8} | {hist_head} | "
+    w = max([22] + [len(r["policy"]) for r in rows])
+    head = (f"{'policy':<{w}} {'score':>7} {'by B' + str(by_block):>8} | {hist_head} | "
             f"{'mean':>8} {'p50':>8} {'p95':>8} {'p99':>8} {'E[C]':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         hist = " ".join(f"{100 * r['exit_histogram'][str(e)]:5.1f}" for e in exits)
-        lines.append(f"{r['policy']:<22} {r['mean_score']:7.2f} {100 * r[f'exit_by_b{by_block}']:7.1f}% | {hist} | "
+        lines.append(f"{r['policy']:<{w}} {r['mean_score']:7.2f} {100 * r[f'exit_by_b{by_block}']:7.1f}% | {hist} | "
                      f"{r['latency_mean_ms']:8.2f} {r['latency_p50_ms']:8.2f} {r['latency_p95_ms']:8.2f} "
                      f"{r['latency_p99_ms']:8.2f} {r['expected_cost_ms']:8.2f}")
     lines.append("score: mean true score x100; histogram: % of scenes stopping at each exit; latency in ms "

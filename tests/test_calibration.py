@@ -137,3 +137,35 @@ def test_cli_writes_eta_with_provenance_and_refuses(tmp_path, bundle):
     assert refused.returncode == 1 and "the cheapest option is" in refused.stderr
     bad = _awam("calibrate", bundle, "--traces", trace, "--navsim-csv", "fifteen.csv", "--budget-ms", 10)
     assert bad.returncode == 2 and "EXIT=FILE" in bad.stderr
+
+
+def test_show_eta_replays_any_eta_and_the_bundles_own(tmp_path):
+    """--show-eta rows are Algorithm 1 at exactly the requested eta, also between the table's candidates
+    (the grid and the distinct Qs), and 'bundle' is the eta the manifest holds: how a calibrated eta does on
+    new traces. Known answer from a hand replay; bad values are refused by name."""
+    from models.config import tiny
+    from runtime.fake_bundle import write_fake_bundle
+
+    bundle = write_fake_bundle(str(tmp_path / "bundle"), tiny().to_dict(), 0, eta=57.3)
+    q = np.array([[50.0, 56.0, 58.0, 40.0, 99.0, 10.0],    # 57.3 first reached at B15 -> picks B15
+                  [56.0, 20.0, 30.0, 40.0, 50.0, 61.0],    # reached only at B30 -> picks B30
+                  [56.0, 57.0, 57.1, 57.2, 57.25, 57.29]])  # never reached -> best of all (B30)
+    true = np.array([[0.1, 0.2, 0.9, 0.4, 0.5, 0.6],
+                     [0.7, 0.1, 0.1, 0.1, 0.1, 0.3],
+                     [0.0, 0.0, 0.0, 0.0, 0.0, 0.8]])
+    trace = tmp_path / "t.jsonl"
+    write_synthetic_trace(trace, q, true, exit_ms=[[3.0, 1.0, 0.5]] * 6)
+    res = _awam("calibrate", bundle, "--traces", trace, "--min-score", 0, "--show-eta", "bundle,57.3", "--dry-run",
+                "--json", tmp_path / "out.json", "--folds", 2, "--allow-unsigned")
+    assert res.returncode == 0, res.stderr
+    shown = json.loads((tmp_path / "out.json").read_text())["shown"]
+    assert [r["policy"] for r in shown] == ["adaptive eta=57.3 (bundle)", "adaptive eta=57.3"]
+    for row in shown:
+        assert row["eta"] == 57.3 and row["mean_score"] == pytest.approx(100 * (0.9 + 0.3 + 0.8) / 3)
+        assert row["exit_histogram"] == {"5": 0.0, "9": 0.0, "15": 1 / 3, "18": 0.0, "22": 0.0, "30": 2 / 3}
+        # 5 common stages of 1 ms, then 4.5 ms per attempted exit: stop at B15 (3 exits) or B30 (6)
+        assert row["latency_mean_ms"] == pytest.approx((5 + 3 * 4.5 + 2 * (5 + 6 * 4.5)) / 3)
+    assert "adaptive eta=57.3 (bundle)" in res.stdout
+    for bad, message in (("fifty", "'fifty' is not a number"), ("150", "outside [0, 100]"), ("nan", "outside")):
+        refused = _awam("calibrate", bundle, "--traces", trace, "--min-score", 0, "--show-eta", bad, "--dry-run")
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
