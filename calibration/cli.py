@@ -123,6 +123,19 @@ def _shown_policies(scored, shown: list[tuple[float, str]]) -> list:
     return policies
 
 
+def _with_comparison(rows: list[dict], policies: list, table, n_boot: int, seed: int) -> list[dict]:
+    """Each row with 'vs_best_fixed': its paired score difference (x100) from the fixed exit that scores best
+    on these traces (chosen on them, so the comparison leans against the adaptive policy)."""
+    from calibration.selection import paired_difference
+
+    best = max(table.fixed, key=lambda p: p.mean_score)
+    out = []
+    for row, policy in zip(rows, policies):
+        d = paired_difference(100 * policy.score, 100 * best.score, n_boot=n_boot, seed=seed)
+        out.append({**row, "vs_best_fixed": {"name": best.name, "score": 100 * best.mean_score, **d}})
+    return out
+
+
 def _choose_kwargs(args) -> dict:
     """The selection request of the command line (calibration.calibrate.choose's keywords)."""
     return {"budget_ms": args.budget_ms, "min_score": args.min_score, "risk": args.risk, "delta": args.delta,
@@ -160,9 +173,15 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2
-    extra = shown + ([choice.policy] if choice is not None and choice.policy.eta not in {p.eta for p in shown}
-                     else [])
+    chosen = [choice.policy] if choice is not None and choice.policy.eta not in {p.eta for p in shown} else []
+    extra = shown + chosen
     print(table.text([], extra))
+    out["shown"] = _with_comparison(out["shown"], shown, table, args.bootstrap, args.seed)
+    for row in _with_comparison([policy_row(p, table.exits, table.by_block) for p in extra], extra, table,
+                                args.bootstrap, args.seed):
+        c = row["vs_best_fixed"]
+        print(f"{row['policy']} vs the best fixed exit here, {c['name']} ({c['score']:.2f}): {c['mean']:+.2f} "
+              f"[{c['ci'][0]:+.2f}, {c['ci'][1]:+.2f}] (paired over scenes, {int(100 * c['level'])}% bootstrap CI)")
     if choice is not None and choice.risk_tests:
         print("risk tests (fixed sequence, strictest first): " + ", ".join(
             f"{t.policy.name}: loss {100 * t.risk_hat:.3f} p={t.p_value:.3g}{'' if t.rejected else ' STOP'}"
@@ -200,7 +219,9 @@ def run(args) -> int:
         out["choice"] = {"eta": None if math.isinf(choice.eta) else choice.eta, "eta_is_inf": math.isinf(choice.eta),
                          "mode": choice.mode, "request": choice.request, "stat": choice.stat, "ci": choice.ci,
                          "mean_score": 100 * choice.policy.mean_score,
-                         "latency_ms": choice.policy.stat_ms(choice.stat)}
+                         "latency_ms": choice.policy.stat_ms(choice.stat),
+                         "vs_best_fixed": _with_comparison([{}], [choice.policy], table, args.bootstrap,
+                                                           args.seed)[0]["vs_best_fixed"]}
     else:
         out["refused"] = err
     if args.json_out:

@@ -177,7 +177,10 @@ REFERENCES = (("expert", "expert"), ("constant velocity", "constant-velocity"), 
 def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str, float],
                cross_validated: float | None = None) -> str:
     """One sentence from the numbers: the chosen adaptive policy against the best fixed exit within the
-    budget, and against the constant-velocity baseline. Scores 0-1 in the policies, x100 in `references`."""
+    budget (with the paired bootstrap interval of the difference over the same scenes), and against the
+    constant-velocity baseline. Scores 0-1 in the policies, x100 in `references`."""
+    from calibration.selection import paired_difference
+
     a = 100 * chosen.mean_score
     eta = "inf" if math.isinf(chosen.eta) else f"{chosen.eta:.4g}"
     within = [p for p in fixed if p.stat_ms(stat) <= budget_ms]
@@ -188,14 +191,16 @@ def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str,
     else:
         best = max(within, key=lambda p: (p.mean_score, -p.stat_ms(stat)))
         b = 100 * best.mean_score
+        lo, hi = paired_difference(100 * chosen.score, 100 * best.score)["ci"]
+        ci = f", paired 95% CI [{lo:+.2f}, {hi:+.2f}]"
         if a > b + 1e-9:
             text = (f"adaptive eta={eta} beats every fixed exit within the {budget_ms:.1f} ms budget ({stat}): "
-                    f"{a:.2f} vs {best.name} {b:.2f} (+{a - b:.2f}{cv})")
+                    f"{a:.2f} vs {best.name} {b:.2f} (+{a - b:.2f}{ci}{cv})")
         elif a >= b - 1e-9:
             text = f"adaptive eta={eta} ties the best fixed exit within the {budget_ms:.1f} ms budget, {best.name} ({b:.2f})"
         else:
             text = (f"{best.name} beats the chosen eta={eta} within this {budget_ms:.1f} ms budget ({stat}): "
-                    f"{b:.2f} vs {a:.2f} ({a - b:+.2f}{cv})")
+                    f"{b:.2f} vs {a:.2f} ({a - b:+.2f}{ci}{cv})")
     const = references.get("constant velocity")
     if const is not None:
         top = max([a] + [100 * p.mean_score for p in within])

@@ -164,5 +164,21 @@ def bootstrap_ci(policy: Policy, stat: str, n_boot: int = 1000, level: float = 0
             "latency_ms": [float(np.quantile(lats, a)), float(np.quantile(lats, 1 - a))]}
 
 
+def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> dict:
+    """mean(a - b) of two policies' per-scene scores on the same scenes, with its percentile bootstrap interval
+    (scenes resampled together, seeded): the comparison a shared scene set supports, tighter than two
+    separate intervals because per-scene difficulty cancels. Same units as a and b."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+        raise ValueError(f"paired_difference needs two equal-length score vectors, got {a.shape} and {b.shape}")
+    d = a - b
+    idx = np.random.default_rng(seed).integers(0, len(d), size=(n_boot, len(d)))
+    boot = d[idx].mean(axis=1)
+    q = (1 - level) / 2
+    return {"mean": float(d.mean()), "ci": [float(np.quantile(boot, q)), float(np.quantile(boot, 1 - q))],
+            "level": level, "n_boot": n_boot, "seed": seed}
+
+
 __all__ = ["NoFeasibleEta", "select_for_budget", "select_for_min_score", "select_with_risk", "bootstrap_ci",
+           "paired_difference",
            "hb_pvalue", "binomial_pvalue", "binom_cdf", "latency_stat"]

@@ -166,6 +166,23 @@ def test_show_eta_replays_any_eta_and_the_bundles_own(tmp_path):
         # 5 common stages of 1 ms, then 4.5 ms per attempted exit: stop at B15 (3 exits) or B30 (6)
         assert row["latency_mean_ms"] == pytest.approx((5 + 3 * 4.5 + 2 * (5 + 6 * 4.5)) / 3)
     assert "adaptive eta=57.3 (bundle)" in res.stdout
+    # the best fixed exit on this trace is the full path (B30: 0.6, 0.3, 0.8); adaptive differs on scene 0 only
+    vs = shown[0]["vs_best_fixed"]
+    assert vs["name"] == "full path" and vs["score"] == pytest.approx(100 * 1.7 / 3)
+    assert vs["mean"] == pytest.approx(10.0) and vs["ci"] == pytest.approx([0.0, 30.0])
+    assert "adaptive eta=57.3 (bundle) vs the best fixed exit here, full path (56.67): +10.00 [+0.00, +30.00]" in res.stdout
     for bad, message in (("fifty", "'fifty' is not a number"), ("150", "outside [0, 100]"), ("nan", "outside")):
         refused = _awam("calibrate", bundle, "--traces", trace, "--min-score", 0, "--show-eta", bad, "--dry-run")
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+
+
+def test_paired_difference_known_answers():
+    from calibration.selection import paired_difference
+
+    b = np.array([0.2, 0.9, 0.5, 0.0])
+    same = paired_difference(b + 0.1, b)
+    assert same["mean"] == pytest.approx(0.1) and same["ci"] == pytest.approx([0.1, 0.1])
+    d = paired_difference(np.array([1.0, 0.0]), np.array([0.0, 0.0]), n_boot=4000, seed=1)
+    assert d["mean"] == 0.5 and d["ci"] == [0.0, 1.0]  # resamples of two scenes: 0, 0.5 or 1
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_difference(np.zeros(3), np.zeros(4))
