@@ -154,11 +154,12 @@ def run(args) -> int:
     try:
         if not (Path(args.bundle) / "manifest.json").is_file():
             raise ValueError(f"{args.bundle}: not a bundle directory (no manifest.json)")
+        requested = _shown_etas(args.show_eta, args.bundle)  # refused before the trace is read
         scored = load_scored_trace(args.traces, scores_file=args.scores, navsim_csv=_navsim_files(args.navsim_csv),
                                    strict_csv=args.strict_csv, metric=args.metric)
         print(scored.report.format())
         table = build_table(scored, candidate_etas(scored.trace.q, _grid(args.grid)))
-        shown = _shown_policies(scored, _shown_etas(args.show_eta, args.bundle))
+        shown = _shown_policies(scored, requested)
     except (ValueError, TraceError, CsvError, ManifestError, OSError) as exc:
         print(f"awam calibrate: {exc}", file=sys.stderr)
         return 2

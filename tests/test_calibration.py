@@ -174,6 +174,7 @@ def test_show_eta_replays_any_eta_and_the_bundles_own(tmp_path):
     for bad, message in (("fifty", "'fifty' is not a number"), ("150", "outside [0, 100]"), ("nan", "outside")):
         refused = _awam("calibrate", bundle, "--traces", trace, "--min-score", 0, "--show-eta", bad, "--dry-run")
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+        assert "true scores from" not in refused.stdout  # refused before the trace is read
 
 
 def test_paired_difference_known_answers():
