@@ -104,7 +104,7 @@ def _shown_etas(text: str, bundle) -> list[tuple[float, str]]:
             eta = float(item)
         except ValueError:
             raise ValueError(f"--show-eta: '{item}' is not a number, 'inf' or 'bundle'") from None
-        if math.isnan(eta) or not (0.0 <= eta <= 100.0 or math.isinf(eta) and eta > 0):
+        if not (0.0 <= eta <= 100.0 or eta == math.inf):  # nan fails both
             raise ValueError(f"--show-eta: {item} is outside [0, 100] (or inf)")
         out.append((eta, ""))
     return out
@@ -165,7 +165,7 @@ def run(args) -> int:
         return 2
     out = {"trace": args.traces, "trace_sha256": scored.trace.sha256, "metric": args.metric,
            "scores": scored.report.to_dict(),
-           "table": table.to_json(), "shown": [policy_row(p, table.exits, table.by_block) for p in shown]}
+           "table": table.to_json()}
     choice, err = None, None
     try:
         choice = choose(table, **_choose_kwargs(args), n_boot=args.bootstrap, seed=args.seed)
@@ -177,9 +177,10 @@ def run(args) -> int:
     chosen = [choice.policy] if choice is not None and choice.policy.eta not in {p.eta for p in shown} else []
     extra = shown + chosen
     print(table.text([], extra))
-    out["shown"] = _with_comparison(out["shown"], shown, table, args.bootstrap, args.seed)
-    for row in _with_comparison([policy_row(p, table.exits, table.by_block) for p in extra], extra, table,
-                                args.bootstrap, args.seed):
+    compared = _with_comparison([policy_row(p, table.exits, table.by_block) for p in extra], extra, table,
+                                args.bootstrap, args.seed)  # rows of shown, then the chosen one if not shown
+    out["shown"] = compared[:len(shown)]
+    for row in compared:
         c = row["vs_best_fixed"]
         print(f"{row['policy']} vs the best fixed exit here, {c['name']} ({c['score']:.2f}): {c['mean']:+.2f} "
               f"[{c['ci'][0]:+.2f}, {c['ci'][1]:+.2f}] (paired over scenes, {int(100 * c['level'])}% bootstrap CI)")
@@ -201,8 +202,7 @@ def run(args) -> int:
         Path(args.plots).mkdir(parents=True, exist_ok=True)
         plot_frontier(Path(args.plots) / "frontier.png", table.fixed, table.adaptive, args.stat,
                       choice.policy if choice else None, args.budget_ms)
-        hist = extra
-        plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, hist or table.adaptive[-1:],
+        plot_exit_histograms(Path(args.plots) / "exit_histogram.png", table.exits, extra or table.adaptive[-1:],
                              chosen=choice.policy if choice else None)
         print(f"wrote {Path(args.plots) / 'frontier.png'} and {Path(args.plots) / 'exit_histogram.png'}")
     cv_estimate = None
@@ -221,8 +221,8 @@ def run(args) -> int:
                          "mode": choice.mode, "request": choice.request, "stat": choice.stat, "ci": choice.ci,
                          "mean_score": 100 * choice.policy.mean_score,
                          "latency_ms": choice.policy.stat_ms(choice.stat),
-                         "vs_best_fixed": _with_comparison([{}], [choice.policy], table, args.bootstrap,
-                                                           args.seed)[0]["vs_best_fixed"]}
+                         "vs_best_fixed": next(r["vs_best_fixed"] for p, r in zip(extra, compared)
+                                               if p.eta == choice.policy.eta)}
     else:
         out["refused"] = err
     if args.json_out:
