@@ -32,7 +32,7 @@ def write_v1(path, version, failed=("tok3",)):
             row["score"] = 0.5 + 0.1 * i
         score_rows.append(row)
     df = pd.DataFrame(score_rows)
-    average_row = df.drop(columns=["token", "valid"]).mean(skipna=True)
+    average_row = df.drop(columns=["token", "valid"]).mean(skipna=True).astype(object)  # takes a str below
     average_row["token"] = "average"
     average_row["valid"] = df["valid"].all()
     df.loc[len(df)] = average_row
@@ -60,7 +60,7 @@ def write_v2_unsuffixed(path, summaries, valid_as_float=False):
     if valid_as_float:
         df["valid"] = df["valid"].astype(float)
     for name in summaries:
-        row = average.copy()
+        row = average.astype(object)  # a copy that takes the str token
         row["token"] = name
         row["valid"] = True
         df.loc[len(df)] = row
@@ -74,9 +74,9 @@ def write_v2_2_two_stage(path):
         one, two = df["frame_type"] == "original", df["frame_type"] == "synthetic"
         df.loc[one, f"{col}_stage_one"] = df.loc[one, col]
         df.loc[two, f"{col}_stage_two"] = df.loc[two, col]
-    df.drop(columns=score_cols, inplace=True)
+    df = df.drop(columns=score_cols)
     df["score"] = df["score_stage_one"].combine_first(df["score_stage_two"])
-    df.drop(columns=["score_stage_one", "score_stage_two"], inplace=True)
+    df = df.drop(columns=["score_stage_one", "score_stage_two"])
     cols = ([f"{c}_stage_one" for c in score_cols if c != "score"] + [f"{c}_stage_two" for c in score_cols if c != "score"]
             + ["score"])
     df = df[["token", "valid"] + cols]
