@@ -3,7 +3,7 @@
 All arms see the same scene frames, in one interleaved loop (bench.timing.interleave): the runtime in full,
 trace, adaptive (the manifest's eta) and fixed (exit 15, or the nearest) modes, the PyTorch eager planner
 in the `modes` asked for, the runtime at each thread count of `thread_counts`, and every variant bundle in
-full and adaptive mode (each at its own manifest eta). Plan noise per frame: calibration.traces.scene_seed,
+full and adaptive mode (each at its own manifest eta). Plan noise per frame: runtime.noise.scene_seed,
 as `awam trace` draws it. True scores come from scenes.evaluator on the returned trajectories, outside
 the timed calls. Then, outside the loop: peak RSS of a fresh planning process (P7) and onnxruntime's
 profiler on the heaviest graph (the per-operator table).
@@ -43,7 +43,7 @@ class BenchFrame:
 
 def scene_frames(scenes_dir, count: int, base_seed: int = 0) -> list[BenchFrame]:
     """`count` frames from the scenes of `scenes_dir` in order (cycling when there are fewer)."""
-    from calibration.traces import scene_seed
+    from runtime.noise import scene_seed
     from scenes.io import load_scene, scene_paths
 
     paths = scene_paths(scenes_dir)

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 from runtime.trust_cli import trust_kwargs
 from calibration.traces import (COMMON_STAGES, EXIT_STAGES, TraceError, TraceWriter, make_header, make_record,
-                                merge_traces, parse_shard, scene_seed, shard_of)
+                                merge_traces, parse_shard, shard_of)
+from runtime.noise import scene_seed
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -94,7 +95,7 @@ def run_trace(bundle_dir, scenes_dir, out, *, shard: tuple[int, int] = (0, 1), t
                          bundle_identity=bundle_identity(manifest), bundle_source=manifest["model"]["source"],
                          threads=threads, host=platform.node(), machine=platform.machine(),
                          created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                         seed_rule=f"calibration.traces.scene_seed(scene_id, {base_seed})", base_seed=base_seed,
+                         seed_rule=f"runtime.noise.scene_seed(scene_id, {base_seed})", base_seed=base_seed,
                          shard=f"{shard[0]}/{shard[1]}", runtime="onnxruntime CPUExecutionProvider")
     evaluator = _evaluator() if evaluate else None
     if evaluate and evaluator is None:

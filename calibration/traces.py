@@ -343,10 +343,6 @@ def shard_of(scene_id: str, n_shards: int) -> int:
     return int.from_bytes(hashlib.sha256(scene_id.encode("utf-8")).digest()[:8], "big") % n_shards
 
 
-def scene_seed(scene_id: str, base_seed: int = 0) -> int:
-    """Per-scene plan seed: stable in the scene id, so shards and reruns draw the same noise."""
-    return int.from_bytes(hashlib.sha256(f"{base_seed}:{scene_id}".encode("utf-8")).digest()[:4], "big")
-
 
 @dataclass
 class MergeReport:

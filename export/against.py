@@ -1,7 +1,7 @@
 """Task-level parity of a variant against its fp32 parent on scenes: `awam verify B2 --against B --scenes DIR`.
 
 Torch-free (runtime, calibration replay and scenes only), so a vehicle-side CI can run it. Both bundles plan
-every scene in trace mode with the same noise (calibration.traces.scene_seed(scene_id, base_seed), as
+every scene in trace mode with the same noise (runtime.noise.scene_seed(scene_id, base_seed), as
 `awam trace` draws it); from the traced Q values Algorithm 1 is replayed at one eta for both
 (calibration.replay.replay_indices, the runtime's own rule), by default the parent's manifest eta, the
 operating point the car runs. Reported:
@@ -57,7 +57,7 @@ def verify_against(candidate_dir, parent_dir, scenes_dir, *, eta: float | None =
                    progress_stream=sys.stderr, trust: dict | None = None) -> dict:
     """The report (JSON-serialisable); report['ok'] is the verdict. Raises BundleError / SceneFileError.
     trust: load_bundle keyword arguments (trusted_keys, allow_unsigned) for both bundles."""
-    from calibration.traces import scene_seed
+    from runtime.noise import scene_seed
     from runtime.bundle import BundleError, load_bundle
     from runtime.planner import Runtime
     from scenes.io import load_scene, scene_paths

@@ -221,9 +221,9 @@ def to_int8_qdq(src: Path, dst: Path, external: bool, feeds: list[dict]) -> dict
 def record_graph_feeds(bundle, scenes_dir, frames: int, threads: int | None = 1, base_seed: int = 0,
                        graphs: set[str] | None = None) -> dict[str, list[dict]]:
     """{graph name: [feeds]}: the inputs every stage of `graphs` (default all) received while the bundle
-    planned the first `frames` scenes of `scenes_dir` in trace mode (noise from calibration.traces.scene_seed,
+    planned the first `frames` scenes of `scenes_dir` in trace mode (noise from runtime.noise.scene_seed,
     as `awam trace` draws it)."""
-    from calibration.traces import scene_seed
+    from runtime.noise import scene_seed
     from runtime.planner import Runtime
     from scenes.io import load_scene, scene_paths
 
@@ -371,7 +371,7 @@ def build_variant(parent_dir, out_dir, variant: str, *, overrides: dict[str, str
         feeds = record_graph_feeds(parent, calibration_scenes, calibration_frames, threads, graphs=qdq)
         calibration = {"scenes": str(calibration_scenes), "frames": int(calibration_frames),
                        "feeds": {name: len(v) for name, v in sorted(feeds.items())},
-                       "seed_rule": "calibration.traces.scene_seed(scene_id, 0)", "mode": "trace"}
+                       "seed_rule": "runtime.noise.scene_seed(scene_id, 0)", "mode": "trace"}
 
     prepare_out_dir(out_dir)
     root = out_dir.resolve()

@@ -7,7 +7,7 @@ adapts them with LoRA; we only freeze). Trained: every `heads.N.*` tensor (proje
 
 Because the frozen part is fixed, every scene is pushed through it once (`precompute`): the hidden state
 [L, D] after each exit's block count (one backbone pass, the video noise of
-`runtime.noise.draw_plan_noise(config, scene.seed)`) and the scorer image feature [F]. Inputs are built
+`runtime.noise.draw_plan_noise(config, plan_seed(scene))`) and the scorer image feature [F]. Inputs are built
 exactly as the runtime builds them (export.reference.frame_inputs: runtime.preprocess, runtime.text).
 
 Actor: sum over exits of `TrajectoryHead.training_loss` (eps MSE, t ~ U{0..train_steps-1}) on the expert
@@ -34,6 +34,7 @@ from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
 from models.head import is_prior_key
+from runtime.noise import scene_seed
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
 DEFAULT_BASE = "random-init:tiny:0"
@@ -105,20 +106,27 @@ class SceneFeatures:
     expert: torch.Tensor
     """[N, 8, 3] expert trajectory, metres / radians."""
     head_noise_init: torch.Tensor
-    """[N, E, 8, 3] the plan noise of each exit (draw_plan_noise with the scene seed)."""
+    """[N, E, 8, 3] the plan noise of each exit (draw_plan_noise with plan_seed(scene))."""
     head_noise_steps: torch.Tensor
     """[N, E, n_steps, 8, 3]."""
     noise_seed: np.ndarray
-    """[N] int64 the draw_plan_noise seed (scene.seed)."""
+    """[N] int64 the draw_plan_noise seed (plan_seed(scene))."""
 
     def __len__(self) -> int:
         return self.exit_hidden.shape[0]
 
 
 @torch.no_grad()
+def plan_seed(scene) -> int:
+    """The plan-noise seed every stage uses for a scene: runtime.noise.scene_seed(scene_id, 0), the seed
+    `awam trace --seed 0` gives it, so the eval stage's plans are that trace's. Not the simulator seed
+    `scene.seed`, whose random stream the video noise would share (runtime.noise.scene_seed says why)."""
+    return scene_seed(scene.scene_id, 0)
+
+
 def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
     """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
-    runtime.text, the plan noise of runtime.noise.draw_plan_noise with the scene seed) and the head / scorer
+    runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene)) and the head / scorer
     inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
     [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
     The blocks treat batch rows independently and every state shares its time rows and RoPE tables, so
@@ -129,7 +137,7 @@ def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
     rows = {k: [] for k in ("f", "ego", "hist", "expert", "ni", "ns", "seed")}
     states = []
     for scene in scenes:
-        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=int(scene.seed))
+        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=plan_seed(scene))
         x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(model.cfg, frame).items()
              if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
         text = model.text_features(x["token_ids"])
@@ -141,7 +149,7 @@ def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
         rows["expert"].append(torch.from_numpy(scene.expert_trajectory.astype(np.float32)))
         rows["ni"].append(torch.stack([x[f"head_noise_init/{l}"] for l in exits]))
         rows["ns"].append(torch.stack([x[f"head_noise_steps/{l}"] for l in exits]))
-        rows["seed"].append(int(scene.seed))
+        rows["seed"].append(frame.seed)
     return states, rows
 
 
@@ -178,7 +186,8 @@ def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None,
                          head_noise_steps=torch.stack(rows["ns"]), noise_seed=np.asarray(rows["seed"], np.int64))
 
 
-FEATURE_CACHE_FORMAT = "adaptive-wam-scene-features"
+FEATURE_CACHE_FORMAT = "adaptive-wam-scene-features-2"
+"""-2: plan noise from plan_seed(scene) (the simulator seed before: caches of that rule are recomputed)."""
 
 
 def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progress: Callable | None = None,

@@ -4,9 +4,21 @@ The PyTorch reference and onnxruntime receive the same arrays, so a plan is repr
 """
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 
 import numpy as np
+
+
+def scene_seed(scene_id: str, base_seed: int = 0) -> int:
+    """Per-scene plan seed: sha256 of f"{base_seed}:{scene_id}", first 4 bytes big-endian (stable in the scene id,
+    so shards and reruns draw the same noise).
+
+    Never plan a simulated scene with its simulator seed (`Scene.seed`): the simulator draws the traffic with
+    numpy.random.default_rng(that seed), the same bit stream `draw_plan_noise` turns into the video noise, so the
+    "pure noise" the backbone reads would carry the scene's own random draws (the highway vehicle density
+    correlates 0.78 with |video_noise[3]|) and a head trained on it learns from them."""
+    return int.from_bytes(hashlib.sha256(f"{base_seed}:{scene_id}".encode("utf-8")).digest()[:4], "big")
 
 
 def video_noise_key() -> str:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from calibration.replay import replay_indices
-from calibration.traces import load_trace, scene_seed
+from calibration.traces import load_trace
+from runtime.noise import scene_seed
 
 N_SCENES = 10
 

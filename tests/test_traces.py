@@ -6,7 +6,8 @@ import pytest
 
 from calibration.synthetic import write_synthetic_trace
 from calibration.traces import (TraceError, TraceWriter, load_trace, make_header, merge_traces, read_lines,
-                                scene_seed, shard_of)
+                                shard_of)
+from runtime.noise import scene_seed
 
 EXITS = (5, 9, 15)
 

@@ -394,3 +394,29 @@ def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
                             "--out", str(tmp_path / "g.safetensors")], capture_output=True, text=True, cwd=ROOT,
                            timeout=600)
     assert wrong.returncode == 2 and "--train-scorer-encoder" in wrong.stderr
+
+
+def test_training_features_draw_plan_noise_from_the_scene_id_not_the_simulator_seed():
+    """The simulator draws a scene's traffic from numpy.random.default_rng(scene.seed), the stream that
+    draw_plan_noise would turn into the video noise: planned with that seed, the backbone's "pure noise"
+    carries the scene's own draws (|video_noise[3]| is the vehicle density's uniform, rescaled). Every stage
+    plans with plan_seed(scene) = scene_seed(scene_id, 0) instead, the seed `awam trace --seed 0` uses."""
+    from models.train import plan_seed
+    from runtime.noise import draw_plan_noise, scene_seed
+
+    torch.set_num_threads(1)
+    scene = slim(load_scene(scene_paths(FIXTURES)[0]))
+    assert scene.scenario == "highway"
+    rng = np.random.default_rng(scene.seed)  # the simulator's own stream, as scenes.simulator draws it
+    rng.integers(8, 18)
+    assert rng.uniform(0.7, 1.6) == pytest.approx(scene.meta["variety"]["vehicles_density"], abs=0)
+
+    model = random_init_model("tiny", 0)
+    feats = scene_features(model, [scene])
+    assert plan_seed(scene) == scene_seed(scene.scene_id, 0) != scene.seed
+    assert int(feats.noise_seed[0]) == plan_seed(scene)
+    planned = draw_plan_noise(model.cfg.to_dict(), plan_seed(scene))
+    simulator = draw_plan_noise(model.cfg.to_dict(), int(scene.seed))
+    for i, e in enumerate(model.cfg.exits):
+        assert torch.equal(feats.head_noise_init[0, i], torch.from_numpy(planned[f"head_noise_init/{e}"]))
+        assert not torch.equal(feats.head_noise_init[0, i], torch.from_numpy(simulator[f"head_noise_init/{e}"]))
