@@ -117,16 +117,17 @@ class SceneFeatures:
 
 
 @torch.no_grad()
-def plan_seed(scene) -> int:
-    """The plan-noise seed every stage uses for a scene: runtime.noise.scene_seed(scene_id, 0), the seed
-    `awam trace --seed 0` gives it, so the eval stage's plans are that trace's. Not the simulator seed
-    `scene.seed`, whose random stream the video noise would share (runtime.noise.scene_seed says why)."""
-    return scene_seed(scene.scene_id, 0)
+def plan_seed(scene, base_seed: int = 0) -> int:
+    """The plan-noise seed of a scene: runtime.noise.scene_seed(scene_id, base_seed), the seed `awam trace
+    --seed base_seed` gives it, so the eval stage's plans are that trace's (training uses base 0). Not the
+    simulator seed `scene.seed`, whose random stream the video noise would share (runtime.noise.scene_seed
+    says why)."""
+    return scene_seed(scene.scene_id, base_seed)
 
 
-def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
+def scene_prologues(model: AdaptiveWAM, scenes, base_seed: int = 0) -> tuple[list, dict[str, list]]:
     """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
-    runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene)) and the head / scorer
+    runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene, base_seed)) and the head / scorer
     inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
     [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
     The blocks treat batch rows independently and every state shares its time rows and RoPE tables, so
@@ -137,7 +138,7 @@ def scene_prologues(model: AdaptiveWAM, scenes) -> tuple[list, dict[str, list]]:
     rows = {k: [] for k in ("f", "ego", "hist", "expert", "ni", "ns", "seed")}
     states = []
     for scene in scenes:
-        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=plan_seed(scene))
+        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=plan_seed(scene, base_seed))
         x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(model.cfg, frame).items()
              if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
         text = model.text_features(x["token_ids"])
@@ -170,13 +171,15 @@ def exit_hidden_states(model: AdaptiveWAM, state) -> list[torch.Tensor]:
 
 
 @torch.inference_mode()
-def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None, chunk: int = 32) -> SceneFeatures:
-    """The frozen pass of every scene: per-scene prologue (`scene_prologues`), then the backbone blocks
-    batched over `chunk` scenes. progress(iterable, total, label) wraps the chunk loop when given."""
+def scene_features(model: AdaptiveWAM, scenes, progress: Callable | None = None, chunk: int = 32,
+                   base_seed: int = 0) -> SceneFeatures:
+    """The frozen pass of every scene: per-scene prologue (`scene_prologues`, plan noise of base_seed), then
+    the backbone blocks batched over `chunk` scenes. progress(iterable, total, label) wraps the chunk loop
+    when given."""
     rows = {k: [] for k in ("h", "f", "ego", "hist", "expert", "ni", "ns", "seed")}
     starts = range(0, len(scenes), chunk)
     for start in (progress(starts, len(starts), "features") if progress else starts):
-        states, part = scene_prologues(model, scenes[start:start + chunk])
+        states, part = scene_prologues(model, scenes[start:start + chunk], base_seed)
         for k, v in part.items():
             rows[k] += v
         rows["h"].append(torch.stack([h.clone() for h in exit_hidden_states(model, batch_states(states))], dim=1))
@@ -191,9 +194,10 @@ FEATURE_CACHE_FORMAT = "adaptive-wam-scene-features-2"
 
 
 def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progress: Callable | None = None,
-                          base: str = DEFAULT_BASE) -> SceneFeatures:
-    """`scene_features`, read from / written to the safetensors file `cache` when given. The cache is keyed by
-    the base spec and the ordered scene ids (metadata); a mismatching or unreadable file is recomputed and
+                          base: str = DEFAULT_BASE, base_seed: int = 0) -> SceneFeatures:
+    """`scene_features` (plan noise of base_seed), read from / written to the safetensors file `cache` when
+    given. The cache is keyed by the base spec, the plan-noise base seed and the ordered scene ids
+    (metadata); a mismatching or unreadable file is recomputed and
     overwritten, never trusted. Saves the frozen pass when a stage is rerun or resumed."""
     import json
     import os
@@ -201,7 +205,7 @@ def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progres
 
     from safetensors.torch import load_file, save_file
 
-    key = {"format": FEATURE_CACHE_FORMAT, "base": base, "scene_ids": json.dumps([s.scene_id for s in scenes])}
+    key = {"format": FEATURE_CACHE_FORMAT, "base": base, "plan_seed_base": str(base_seed), "scene_ids": json.dumps([s.scene_id for s in scenes])}
     if cache and Path(cache).is_file():
         try:
             from safetensors import safe_open
@@ -212,7 +216,7 @@ def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progres
                 return SceneFeatures(noise_seed=t.pop("noise_seed").numpy(), **t)
         except Exception:  # noqa: BLE001  a torn or foreign file: recompute
             pass
-    feats = scene_features(model, scenes, progress)
+    feats = scene_features(model, scenes, progress, base_seed=base_seed)
     if cache:
         tensors = {f.name: getattr(feats, f.name).contiguous() for f in dataclasses.fields(SceneFeatures)
                    if f.name != "noise_seed"}

@@ -71,6 +71,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "may differ from --init's config in its head only; --init's heads are not carried")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
+    parser.add_argument("--plan-seed", type=int, default=0, metavar="S",
+                        help="eval: draw each scene's plan noise from runtime.noise.scene_seed(scene_id, S), the draw "
+                             "`awam trace --seed S` plans with (default 0; training stages always use 0)")
     parser.add_argument("--val-from", type=int, default=0, metavar="I",
                         help="skip the first I validation scenes (a held-out slice after model selection)")
     parser.add_argument("--scenes", required=True, metavar="DIR", help="training scene directory")
@@ -152,6 +155,10 @@ def _check(args) -> None:
         raise ValueError("--latent-noise and --guidance must be >= 0")
     if args.val_from < 0:
         raise ValueError(f"--val-from must be >= 0, got {args.val_from}")
+    if args.plan_seed != 0 and args.stage != "eval":
+        raise ValueError("--plan-seed belongs to --stage eval (every training stage plans with seed 0)")
+    if args.plan_seed < 0:
+        raise ValueError(f"--plan-seed must be >= 0, got {args.plan_seed}")
     if args.final_scorer_steps < 0 or args.seed < 0 or (args.lr is not None and not args.lr > 0):
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
     if not args.encoder_lr > 0:
@@ -286,9 +293,11 @@ def run(args) -> int:
                            cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress,
                                                  feature_base), start)
     if args.stage == "eval":
-        val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base)
+        val_feats = cached_scene_features(model, val_scenes, cache(f"val-from{args.val_from}"), progress, feature_base,
+                                          base_seed=args.plan_seed)
         metrics = validate(model, val_feats, val_scenes, baselines)
         record = {"stage": "eval", "command": "awam train " + " ".join(sys.argv[2:]), "init": args.init,
+                  "plan_seed": f"runtime.noise.scene_seed(scene_id, {args.plan_seed})",
                   "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
                   "ego_mlp_train_scenes": len(train_scenes), "val_metrics": metrics,
                   "seconds": round(time.perf_counter() - start, 1)}

@@ -204,6 +204,9 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
                                          "--preset", "wan2.2-ti2v-5b"], capture_output=True, text=True, cwd=ROOT)
     assert wrong_preset.returncode == 2 and "in backbone, camera" in wrong_preset.stderr
     assert "load train" not in wrong_preset.stderr  # refused from the headers, before any scene is read
+    plan_seed_in_training = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--plan-seed", "1"],
+                                           capture_output=True, text=True, cwd=ROOT)
+    assert plan_seed_in_training.returncode == 2 and "--plan-seed belongs to --stage eval" in plan_seed_in_training.stderr
     assert not (tmp_path / "m.safetensors").exists()
 
 
@@ -420,3 +423,8 @@ def test_training_features_draw_plan_noise_from_the_scene_id_not_the_simulator_s
     for i, e in enumerate(model.cfg.exits):
         assert torch.equal(feats.head_noise_init[0, i], torch.from_numpy(planned[f"head_noise_init/{e}"]))
         assert not torch.equal(feats.head_noise_init[0, i], torch.from_numpy(simulator[f"head_noise_init/{e}"]))
+    # the eval stage's --plan-seed S: the draw `awam trace --seed S` plans with
+    other = scene_features(model, [scene], base_seed=3)
+    assert int(other.noise_seed[0]) == scene_seed(scene.scene_id, 3) != plan_seed(scene)
+    drawn = draw_plan_noise(model.cfg.to_dict(), scene_seed(scene.scene_id, 3))
+    assert torch.equal(other.head_noise_init[0, 0], torch.from_numpy(drawn[f"head_noise_init/{model.cfg.exits[0]}"]))
