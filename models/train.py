@@ -116,7 +116,6 @@ class SceneFeatures:
         return self.exit_hidden.shape[0]
 
 
-@torch.no_grad()
 def plan_seed(scene, base_seed: int = 0) -> int:
     """The plan-noise seed of a scene: runtime.noise.scene_seed(scene_id, base_seed), the seed `awam trace
     --seed base_seed` gives it, so the eval stage's plans are that trace's (training uses base 0). Not the
@@ -125,6 +124,7 @@ def plan_seed(scene, base_seed: int = 0) -> int:
     return scene_seed(scene.scene_id, base_seed)
 
 
+@torch.no_grad()
 def scene_prologues(model: AdaptiveWAM, scenes, base_seed: int = 0) -> tuple[list, dict[str, list]]:
     """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
     runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene, base_seed)) and the head / scorer
