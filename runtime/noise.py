@@ -16,8 +16,9 @@ def scene_seed(scene_id: str, base_seed: int = 0) -> int:
 
     Never plan a simulated scene with its simulator seed (`Scene.seed`): the simulator draws the traffic with
     numpy.random.default_rng(that seed), the same bit stream `draw_plan_noise` turns into the video noise, so the
-    "pure noise" the backbone reads would carry the scene's own random draws (the highway vehicle density
-    correlates 0.78 with |video_noise[3]|) and a head trained on it learns from them."""
+    "pure noise" the backbone reads would carry the scene's own random draws (the vehicle density correlates
+    0.76 with |video_noise[3]| over the 875 highway and exit scenes of train seed 0) and a head trained on it
+    learns from them."""
     return int.from_bytes(hashlib.sha256(f"{base_seed}:{scene_id}".encode("utf-8")).digest()[:4], "big")
 
 
