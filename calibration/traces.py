@@ -343,7 +343,6 @@ def shard_of(scene_id: str, n_shards: int) -> int:
     return int.from_bytes(hashlib.sha256(scene_id.encode("utf-8")).digest()[:8], "big") % n_shards
 
 
-
 @dataclass
 class MergeReport:
     out: str

@@ -127,8 +127,8 @@ def plan_seed(scene, base_seed: int = 0) -> int:
 @torch.no_grad()
 def scene_prologues(model: AdaptiveWAM, scenes, base_seed: int = 0) -> tuple[list, dict[str, list]]:
     """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
-    runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene, base_seed)) and the head / scorer
-    inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
+    runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene, base_seed)) and the
+    head / scorer inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
     [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
     The blocks treat batch rows independently and every state shares its time rows and RoPE tables, so
     `batch_states` concatenates them into one batch."""
@@ -138,7 +138,8 @@ def scene_prologues(model: AdaptiveWAM, scenes, base_seed: int = 0) -> tuple[lis
     rows = {k: [] for k in ("f", "ego", "hist", "expert", "ni", "ns", "seed")}
     states = []
     for scene in scenes:
-        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command, seed=plan_seed(scene, base_seed))
+        frame = Frame(image=scene.camera, ego_history=scene.ego_history, command=scene.command,
+                      seed=plan_seed(scene, base_seed))
         x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame_inputs(model.cfg, frame).items()
              if isinstance(v, np.ndarray)}  # 'caption' is the str the token ids were built from
         text = model.text_features(x["token_ids"])
@@ -197,15 +198,15 @@ def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progres
                           base: str = DEFAULT_BASE, base_seed: int = 0) -> SceneFeatures:
     """`scene_features` (plan noise of base_seed), read from / written to the safetensors file `cache` when
     given. The cache is keyed by the base spec, the plan-noise base seed and the ordered scene ids
-    (metadata); a mismatching or unreadable file is recomputed and
-    overwritten, never trusted. Saves the frozen pass when a stage is rerun or resumed."""
+    (metadata); a mismatching or unreadable file is recomputed and overwritten, never trusted. Saves the frozen pass when a stage is rerun or resumed."""
     import json
     import os
     from pathlib import Path
 
     from safetensors.torch import load_file, save_file
 
-    key = {"format": FEATURE_CACHE_FORMAT, "base": base, "plan_seed_base": str(base_seed), "scene_ids": json.dumps([s.scene_id for s in scenes])}
+    key = {"format": FEATURE_CACHE_FORMAT, "base": base, "plan_seed_base": str(base_seed),
+           "scene_ids": json.dumps([s.scene_id for s in scenes])}
     if cache and Path(cache).is_file():
         try:
             from safetensors import safe_open

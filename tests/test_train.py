@@ -206,7 +206,8 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
     assert "load train" not in wrong_preset.stderr  # refused from the headers, before any scene is read
     plan_seed_in_training = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--plan-seed", "1"],
                                            capture_output=True, text=True, cwd=ROOT)
-    assert plan_seed_in_training.returncode == 2 and "--plan-seed belongs to --stage eval" in plan_seed_in_training.stderr
+    assert plan_seed_in_training.returncode == 2
+    assert "--plan-seed belongs to --stage eval" in plan_seed_in_training.stderr
     assert not (tmp_path / "m.safetensors").exists()
 
 
