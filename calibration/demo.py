@@ -177,8 +177,9 @@ REFERENCES = (("expert", "expert"), ("constant velocity", "constant-velocity"), 
 def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str, float],
                cross_validated: float | None = None) -> str:
     """One sentence from the numbers: the chosen adaptive policy against the best fixed exit within the
-    budget (with the paired bootstrap interval of the difference over the same scenes), and against the
-    constant-velocity baseline. Scores 0-1 in the policies, x100 in `references`."""
+    budget (with the paired bootstrap interval of the difference over the same scenes: "beats" only when
+    it excludes 0, else "scores above" and a clause saying the scenes do not separate them), and against
+    the constant-velocity baseline. Scores 0-1 in the policies, x100 in `references`."""
     from calibration.selection import paired_difference
 
     a = 100 * chosen.mean_score
@@ -193,14 +194,18 @@ def conclusion(chosen, fixed, budget_ms: float, stat: str, references: dict[str,
         b = 100 * best.mean_score
         lo, hi = paired_difference(100 * chosen.score, 100 * best.score)["ci"]
         ci = f", paired 95% CI [{lo:+.2f}, {hi:+.2f}]"
+        separated = lo > 0 or hi < 0  # else the scenes do not tell the two policies apart
+        beats = "beats" if separated else "scores above"
         if a > b + 1e-9:
-            text = (f"adaptive eta={eta} beats every fixed exit within the {budget_ms:.1f} ms budget ({stat}): "
+            text = (f"adaptive eta={eta} {beats} every fixed exit within the {budget_ms:.1f} ms budget ({stat}): "
                     f"{a:.2f} vs {best.name} {b:.2f} (+{a - b:.2f}{ci}{cv})")
         elif a >= b - 1e-9:
             text = f"adaptive eta={eta} ties the best fixed exit within the {budget_ms:.1f} ms budget, {best.name} ({b:.2f})"
         else:
-            text = (f"{best.name} beats the chosen eta={eta} within this {budget_ms:.1f} ms budget ({stat}): "
+            text = (f"{best.name} {beats} the chosen eta={eta} within this {budget_ms:.1f} ms budget ({stat}): "
                     f"{b:.2f} vs {a:.2f} ({a - b:+.2f}{ci}{cv})")
+        if not separated and abs(a - b) > 1e-9:
+            text += f"; the interval includes 0: these {len(chosen.score)} scenes do not tell the two apart"
     const = references.get("constant velocity")
     if const is not None:
         top = max([a] + [100 * p.mean_score for p in within])

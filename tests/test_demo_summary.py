@@ -31,6 +31,21 @@ def test_a_fixed_exit_that_beats_the_chosen_eta_is_named():
     assert "65.00 (-5.00, paired 95% CI [-5.00, -5.00]; the chosen eta cross-validated: 63.50)" in text and "not above the constant-velocity baseline (80.00)" in text
 
 
+def test_a_difference_whose_interval_includes_zero_is_not_called_a_win():
+    """Per-scene differences of both signs: the paired interval straddles 0, so the higher mean 'scores above'
+    and the line says the scenes do not separate the two; a constant difference still 'beats'."""
+    chosen = _policy("a", "adaptive", 60.0, None, 0.0, 95.0)
+    chosen.score[:] = [0.9, 0.5, 0.9, 0.5]  # mean 0.70
+    fixed_b9 = _policy("fixed B9", "fixed", None, 9, 0.0, 80.0)
+    fixed_b9.score[:] = [1.0, 0.2, 1.0, 0.2]  # mean 0.60; differences -10, +30, -10, +30 points
+    text = conclusion(chosen, [FIXED[0], fixed_b9], 100.0, "mean", {})
+    assert text.startswith("adaptive eta=60 scores above every fixed exit within the 100.0 ms budget (mean): 70.00 vs fixed B9 60.00")
+    assert text.endswith("the interval includes 0: these 4 scenes do not tell the two apart")
+    fixed_b9.score[:] = [1.0, 0.6, 1.0, 0.6]  # mean 0.80, 10 points above the adaptive policy on every scene
+    text = conclusion(chosen, [FIXED[0], fixed_b9], 100.0, "mean", {})
+    assert text.startswith("fixed B9 beats the chosen eta=60") and "interval includes 0" not in text
+
+
 def test_no_fixed_exit_within_the_budget():
     text = conclusion(_policy("a", "adaptive", 50.0, None, 0.6, 40.0), FIXED, 45.0, "mean", {})
     assert text.startswith("no fixed exit fits the 45.0 ms budget")
