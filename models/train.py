@@ -128,8 +128,8 @@ def plan_seed(scene, base_seed: int = 0) -> int:
 def scene_prologues(model: AdaptiveWAM, scenes, base_seed: int = 0) -> tuple[list, dict[str, list]]:
     """Per scene, the prologue as the planner runs it (export.reference.frame_inputs: runtime.preprocess,
     runtime.text, the plan noise of runtime.noise.draw_plan_noise with plan_seed(scene, base_seed)) and the
-    head / scorer inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego' [8], 'hist'
-    [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
+    head / scorer inputs. Returns (PrologueStates of batch 1, rows) with rows 'f' scorer feature [F], 'ego'
+    [8], 'hist' [12], 'expert' [8, 3], 'ni' [E, 8, 3], 'ns' [E, n_steps, 8, 3] tensors and 'seed' ints, one per scene.
     The blocks treat batch rows independently and every state shares its time rows and RoPE tables, so
     `batch_states` concatenates them into one batch."""
     from export.reference import Frame, frame_inputs
@@ -198,7 +198,8 @@ def cached_scene_features(model: AdaptiveWAM, scenes, cache: str | None, progres
                           base: str = DEFAULT_BASE, base_seed: int = 0) -> SceneFeatures:
     """`scene_features` (plan noise of base_seed), read from / written to the safetensors file `cache` when
     given. The cache is keyed by the base spec, the plan-noise base seed and the ordered scene ids
-    (metadata); a mismatching or unreadable file is recomputed and overwritten, never trusted. Saves the frozen pass when a stage is rerun or resumed."""
+    (metadata); a mismatching or unreadable file is recomputed and overwritten, never trusted. Saves the
+    frozen pass when a stage is rerun or resumed."""
     import json
     import os
     from pathlib import Path
