@@ -34,6 +34,7 @@ from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
 from models.head import is_prior_key
+from models.scorer_metrics import exit_selection_diagnostics, scorer_diagnostics, spearman
 from runtime.noise import scene_seed
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
@@ -598,48 +599,6 @@ def _mean_over_ranks(value: torch.Tensor, n_ranks: int) -> torch.Tensor:
 # Validation
 # --------------------------------------------------------------------------------------------------------
 
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation with average ranks for ties (nan when either side is constant)."""
-    ra, rb = _ranks(a), _ranks(b)
-    if ra.std() == 0 or rb.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(ra, rb)[0, 1])
-
-
-def auc(score: np.ndarray, positive: np.ndarray) -> float:
-    """ROC AUC of `score` for the boolean `positive` (Mann-Whitney with average ranks; nan if one class)."""
-    positive = np.asarray(positive, bool)
-    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    r = _ranks(score)
-    return float((r[positive].sum() - n_pos * (n_pos - 1) / 2) / (n_pos * n_neg))
-
-
-def _ranks(x) -> np.ndarray:
-    """0-based ranks with average ranks for ties."""
-    x = np.asarray(x, np.float64)
-    order = np.argsort(x, kind="stable")
-    r = np.empty(len(x))
-    r[order] = np.arange(len(x), dtype=np.float64)
-    for value in np.unique(x):
-        tie = x == value
-        if tie.sum() > 1:
-            r[tie] = r[tie].mean()
-    return r
-
-
-def scorer_diagnostics(pred: np.ndarray, true: np.ndarray) -> dict:
-    """Per component (COMPONENTS order) of predicted probabilities pred [M, 6] against evaluator labels true
-    [M, 6]: Brier score mean (p - y)^2, the AUC of p for the label y == 1 (nan where every label is 1 or
-    none is), and the share of labels equal to 1."""
-    out = {}
-    for j, name in enumerate(COMPONENTS):
-        p, y = pred[:, j].astype(np.float64), true[:, j].astype(np.float64)
-        out[name] = {"brier": float(((p - y) ** 2).mean()), "auc": auc(p, y >= 1.0), "label_one": float((y >= 1.0).mean())}
-    return out
-
-
 @torch.no_grad()
 def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes, baselines: dict[str, np.ndarray] | None = None) -> dict:
     """Val metrics (PDM scores x 100). Per exit: mean true score of the head trajectory (plan noise, DDIM
@@ -684,6 +643,7 @@ def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes, baselines: dict[s
         "best_q_exit_histogram": {str(l): int((pick == j).sum()) for j, l in enumerate(exits)},
         "oracle_exit": 100 * float(true.max(axis=1).mean()),
         "q_spearman_all": spearman(q.reshape(-1), true.reshape(-1)),
+        "exit_selection": exit_selection_diagnostics(q, true),
         "scorer_all": scorer_diagnostics(pred_np.reshape(-1, len(COMPONENTS)), comps_true.reshape(-1, len(COMPONENTS))),
         "q_range": [float(q.min()), float(q.max())],
         "components": list(COMPONENTS),
@@ -700,6 +660,20 @@ def format_metrics(metrics: dict) -> str:
     lines.append(f"{'oracle exit':<22}{metrics['oracle_exit']:>8.2f}")
     lines.append(f"Q vs score Spearman (all scene x exit pairs): {metrics['q_spearman_all']:.3f}; "
                  f"Q range {metrics['q_range'][0]:.1f} .. {metrics['q_range'][1]:.1f}")
+    if "exit_selection" in metrics:
+        sel = metrics["exit_selection"]
+        tie = f"{100 * sel['tie']:.0f}%"
+        lines.append(f"Spearman between scenes (scene means) {sel['spearman_between_scenes']:.3f}, within a scene "
+                     f"{sel['spearman_within_scene_mean']:.3f} (mean of {sel['within_scene_scenes']} scenes whose "
+                     "exits differ)")
+        lines.append(f"best-Q pick among the exits: the true best in {100 * sel['top_exact']:.1f}% of scenes, within "
+                     f"{tie} of it in {100 * sel['top_within_tie']:.1f}%; gap > 20% in "
+                     f"{100 * sel['gap_over_20']:.1f}%, "
+                     f">= 50% below a near-perfect exit in {100 * sel['gap_50_near_perfect']:.1f}%; exits tied at the "
+                     f"top in {100 * sel['tied_top']:.1f}%")
+        fixed = zip(metrics["per_exit"], sel["top_within_tie_by_exit"], sel["gap_over_20_by_exit"])
+        lines.append(f"always one exit, within {tie} of the best / gap > 20%: "
+                     + ", ".join(f"B{name.split()[-1]} {100 * v:.1f}% / {100 * g:.1f}%" for name, v, g in fixed))
     if "scorer_all" in metrics:
         lines.append("scorer (all exits): " + ", ".join(
             f"{k} AUC {v['auc']:.2f} Brier {v['brier']:.3f}" for k, v in metrics["scorer_all"].items()))
