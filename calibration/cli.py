@@ -148,6 +148,7 @@ def run(args) -> int:
     from calibration.manifest_edit import ManifestError
     from calibration.navsim_csv import CsvError
     from calibration.replay import candidate_etas, policy_row
+    from calibration.scorer_quality import exit_selection_diagnostics, format_exit_selection, json_ready
     from calibration.selection import NoFeasibleEta
     from calibration.traces import TraceError
 
@@ -158,6 +159,9 @@ def run(args) -> int:
         scored = load_scored_trace(args.traces, scores_file=args.scores, navsim_csv=_navsim_files(args.navsim_csv),
                                    strict_csv=args.strict_csv, metric=args.metric)
         print(scored.report.format())
+        scorer = exit_selection_diagnostics(scored.trace.q, scored.scores) if len(scored.trace.exits) > 1 else None
+        if scorer is not None:
+            print(format_exit_selection(scorer, scored.trace.exits))
         table = build_table(scored, candidate_etas(scored.trace.q, _grid(args.grid)))
         shown = _shown_policies(scored, requested)
     except (ValueError, TraceError, CsvError, ManifestError, OSError) as exc:
@@ -165,7 +169,7 @@ def run(args) -> int:
         return 2
     out = {"trace": args.traces, "trace_sha256": scored.trace.sha256, "metric": args.metric,
            "scores": scored.report.to_dict(),
-           "table": table.to_json()}
+           "scorer": None if scorer is None else json_ready(scorer), "table": table.to_json()}
     choice, err = None, None
     try:
         choice = choose(table, **_choose_kwargs(args), n_boot=args.bootstrap, seed=args.seed)

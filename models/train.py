@@ -34,7 +34,8 @@ from models.awam import AdaptiveWAM
 from models.config import COMPONENTS
 from models.gamma import q_value
 from models.head import is_prior_key
-from models.scorer_metrics import exit_selection_diagnostics, scorer_diagnostics, spearman
+from calibration.scorer_quality import (exit_selection_diagnostics, format_exit_selection, scorer_diagnostics,
+                                        spearman)
 from runtime.noise import scene_seed
 
 TRAINABLE_PREFIXES = ("heads.", "scorer.traj_mlp.", "scorer.heads.")
@@ -661,19 +662,8 @@ def format_metrics(metrics: dict) -> str:
     lines.append(f"Q vs score Spearman (all scene x exit pairs): {metrics['q_spearman_all']:.3f}; "
                  f"Q range {metrics['q_range'][0]:.1f} .. {metrics['q_range'][1]:.1f}")
     if "exit_selection" in metrics:
-        sel = metrics["exit_selection"]
-        tie = f"{100 * sel['tie']:.0f}%"
-        lines.append(f"Spearman between scenes (scene means) {sel['spearman_between_scenes']:.3f}, within a scene "
-                     f"{sel['spearman_within_scene_mean']:.3f} (mean of {sel['within_scene_scenes']} scenes whose "
-                     "exits differ)")
-        lines.append(f"best-Q pick among the exits: the true best in {100 * sel['top_exact']:.1f}% of scenes, within "
-                     f"{tie} of it in {100 * sel['top_within_tie']:.1f}%; gap > 20% in "
-                     f"{100 * sel['gap_over_20']:.1f}%, "
-                     f">= 50% below a near-perfect exit in {100 * sel['gap_50_near_perfect']:.1f}%; exits tied at the "
-                     f"top in {100 * sel['tied_top']:.1f}%")
-        fixed = zip(metrics["per_exit"], sel["top_within_tie_by_exit"], sel["gap_over_20_by_exit"])
-        lines.append(f"always one exit, within {tie} of the best / gap > 20%: "
-                     + ", ".join(f"B{name.split()[-1]} {100 * v:.1f}% / {100 * g:.1f}%" for name, v, g in fixed))
+        exits = [int(name.split()[-1]) for name in metrics["per_exit"]]  # "exit 5" -> 5
+        lines.append(format_exit_selection(metrics["exit_selection"], exits))
     if "scorer_all" in metrics:
         lines.append("scorer (all exits): " + ", ".join(
             f"{k} AUC {v['auc']:.2f} Brier {v['brier']:.3f}" for k, v in metrics["scorer_all"].items()))

@@ -171,6 +171,12 @@ def test_show_eta_replays_any_eta_and_the_bundles_own(tmp_path):
     assert vs["name"] == "full path" and vs["score"] == pytest.approx(100 * 1.7 / 3)
     assert vs["mean"] == pytest.approx(10.0) and vs["ci"] == pytest.approx([0.0, 30.0])
     assert "adaptive eta=57.3 (bundle) vs the best fixed exit here, full path (56.67): +10.00 [+0.00, +30.00]" in res.stdout
+    # the scorer report: argmax Q picks B22 (0.5 of a best 0.9), B30 (0.3 of 0.7) and B30 (0.8, the best)
+    scorer = json.loads((tmp_path / "out.json").read_text())["scorer"]
+    assert scorer["scenes"] == 3 and scorer["top_exact"] == pytest.approx(1 / 3)
+    assert scorer["top_within_tie"] == pytest.approx(1 / 3) and scorer["gap_over_20"] == pytest.approx(2 / 3)
+    assert scorer["gap_50_near_perfect"] == 0.0 and scorer["top_within_tie_by_exit"][-1] == pytest.approx(1 / 3)
+    assert "its pick among the exits is the true best in 33.3%, within 5% of it in 33.3%" in res.stdout
     for bad, message in (("fifty", "'fifty' is not a number"), ("150", "outside [0, 100]"), ("nan", "outside")):
         refused = _awam("calibrate", bundle, "--traces", trace, "--min-score", 0, "--show-eta", bad, "--dry-run")
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from models.scorer_metrics import auc, exit_selection_diagnostics, spearman
+from calibration.scorer_quality import (auc, exit_selection_diagnostics, format_exit_selection, json_ready,
+                                        spearman)
 
 
 def test_spearman_uses_average_ranks_and_auc_counts_pairs():
@@ -47,6 +48,22 @@ def test_exit_selection_counts_picks_gaps_and_ties():
     expected = np.mean([1.0, -0.5, -1.0, 0.0])
     assert sel["spearman_within_scene_mean"] == pytest.approx(expected)
     assert sel["spearman_between_scenes"] == pytest.approx(spearman(q.mean(1), true.mean(1)))
+    assert sel["spearman_all_pairs"] == pytest.approx(spearman(q.reshape(-1), true.reshape(-1)))
+    text = format_exit_selection(sel, [5, 9, 15])
+    assert "true best in 40.0%, within 5% of it in 60.0%, more than 20% below it in 40.0%" in text
+    assert "B9 80.0% / 20.0%" in text and "mean of 4 scenes whose exits differ" in text
+
+
+def test_json_ready_replaces_the_nan_of_a_constant_ranking():
+    """One scene whose exits all score the same: no within-scene Spearman (nan), which strict JSON
+    (`awam calibrate --json`, allow_nan=False) cannot hold; json_ready writes None there."""
+    import json
+
+    sel = exit_selection_diagnostics(np.array([[1.0, 2.0]]), np.array([[0.5, 0.5]]))
+    assert math.isnan(sel["spearman_within_scene_mean"]) and sel["within_scene_scenes"] == 0
+    clean = json_ready(sel)
+    assert clean["spearman_within_scene_mean"] is None and clean["top_exact"] == 1.0
+    json.dumps(clean, allow_nan=False)
 
 
 def test_exit_selection_refuses_mismatched_shapes():

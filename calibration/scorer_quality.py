@@ -1,13 +1,16 @@
 """Ranking metrics of the scorer: rank correlation, AUC / Brier per evaluator component, and how its pick
 among a scene's exit plans compares with the best of them (the paper's scorer-reliability measures).
 
-Pure numpy; every function takes arrays and returns plain floats / dicts that go into the eval records.
+Pure numpy (no torch: the runtime-only install runs `awam calibrate`); every function takes arrays and
+returns plain floats / dicts, for the training stages' val records and `awam calibrate`'s report.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from models.config import COMPONENTS
+from runtime.gamma import COMPONENTS
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
@@ -73,7 +76,8 @@ def exit_selection_diagnostics(q: np.ndarray, true: np.ndarray, tie: float = 0.0
     - top_exact_by_exit, top_within_tie_by_exit, gap_over_20_by_exit, gap_50_near_perfect_by_exit: [E],
       the same four shares for a policy that always takes exit j (what the scorer's pick is read against)
 
-    Spearman parts: spearman_between_scenes is that of the scene means of q and of true;
+    Spearman: spearman_all_pairs over all N x E (scene, exit) pairs (the issue's figure), and its parts:
+    spearman_between_scenes, that of the scene means of q and of true;
     spearman_within_scene_mean the mean over the `within_scene_scenes` scenes where both q and true vary
     across the exits of the per-scene Spearman (nan if there is none)."""
     q = np.asarray(q, np.float64)
@@ -104,7 +108,32 @@ def exit_selection_diagnostics(q: np.ndarray, true: np.ndarray, tie: float = 0.0
         "gap_50_near_perfect_by_exit": (near & (gaps >= 0.5 - 1e-12)).mean(axis=0).tolist(),
         "tie": tie,
         "near_perfect": near_perfect,
+        "spearman_all_pairs": spearman(q.reshape(-1), true.reshape(-1)),
         "spearman_between_scenes": spearman(q.mean(axis=1), true.mean(axis=1)),
         "spearman_within_scene_mean": float(np.mean(within)) if within else float("nan"),
         "within_scene_scenes": len(within),
     }
+
+
+def json_ready(sel: dict) -> dict:
+    """`sel` with every non-finite float (a Spearman of constant inputs) as None, for strict JSON."""
+    def clean(v):
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+    return {k: clean(v) for k, v in sel.items()}
+
+
+def format_exit_selection(sel: dict, exits) -> str:
+    """Three lines for a person: the best-Q pick against the best exit, the same for each fixed exit, and the
+    Spearman with its parts (`sel` from exit_selection_diagnostics on the exits `exits`, in their order)."""
+    tie = f"{100 * sel['tie']:.0f}%"
+    fixed = ", ".join(f"B{e} {100 * w:.1f}% / {100 * g:.1f}%"
+                      for e, w, g in zip(exits, sel["top_within_tie_by_exit"], sel["gap_over_20_by_exit"]))
+    return (f"scorer over {sel['scenes']} scenes: its pick among the exits is the true best in "
+            f"{100 * sel['top_exact']:.1f}%, within {tie} of it in {100 * sel['top_within_tie']:.1f}%, more than "
+            f"20% below it in {100 * sel['gap_over_20']:.1f}% (exits tied at the top in {100 * sel['tied_top']:.1f}%)\n"
+            f"  always one exit, within {tie} / more than 20% below: {fixed}\n"
+            f"  Q-vs-true-score Spearman over all (scene, exit) pairs {sel['spearman_all_pairs']:.3f}: between scenes "
+            f"{sel['spearman_between_scenes']:.3f}, within a scene {sel['spearman_within_scene_mean']:.3f} "
+            f"(mean of {sel['within_scene_scenes']} scenes whose exits differ)")
