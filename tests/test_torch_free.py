@@ -1,4 +1,4 @@
-"""The runtime, `awam plan` and `awam verify BUNDLE` (no checkpoint) work where importing torch fails.
+"""The runtime, `awam plan`, `awam calibrate` and `awam verify BUNDLE` (no checkpoint) work where importing torch fails.
 
 Each check runs in a fresh interpreter whose sys.meta_path refuses torch (ImportError), on a real fake
 bundle on disk; the runtime must also not pull in models or export.
@@ -117,3 +117,26 @@ def test_awam_verify_without_checkpoint_without_torch(bundle_and_image):
         raise SystemExit(main(["verify", {root!r}, "--allow-unsigned"]))
     """, timeout=300)
     assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:])
+
+
+def test_awam_calibrate_and_its_scorer_report_without_torch(bundle_and_image, tmp_path):
+    """`awam calibrate` (the runtime-only install runs it) selects eta and prints the scorer report
+    (calibration.scorer_quality) with torch import-blocked, and loads no models / export module."""
+    from calibration.synthetic import write_synthetic_trace
+
+    root, _ = bundle_and_image
+    rng = np.random.default_rng(0)
+    q = np.sort(rng.uniform(40, 100, size=(40, 6)), axis=1)
+    true = np.clip(q / 100 + rng.normal(0, 0.05, size=(40, 6)), 0, 1)
+    trace = str(tmp_path / "t.jsonl")
+    write_synthetic_trace(trace, q, true, exit_ms=[[3.0, 1.0, 0.5]] * 6)
+    proc = run_blocked(f"""
+        import sys
+        from awam.cli import main
+        rc = main(["calibrate", {root!r}, "--traces", {trace!r}, "--budget-ms", "20", "--dry-run", "--allow-unsigned"])
+        leaked = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "models", "export"))
+        assert not leaked, leaked
+        raise SystemExit(rc)
+    """)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "scorer over 40 scenes: its pick among the exits" in proc.stdout and "chosen eta" in proc.stdout
