@@ -92,20 +92,20 @@ def exit_selection_diagnostics(q: np.ndarray, true: np.ndarray, tie: float = 0.0
     safe_best = np.where(best > 0, best, 1.0)[:, None]
     gaps = np.where(best[:, None] > 0, (best[:, None] - true) / safe_best, 0.0)  # [N, E] every exit's gap
     gap = gaps[np.arange(n), pick]
-    near = best[:, None] >= near_perfect
+    near = best >= near_perfect  # [N] an available near-perfect exit
     within = [spearman(q[i], true[i]) for i in range(n) if np.ptp(q[i]) > 0 and np.ptp(true[i]) > 0]
     return {
         "scenes": n,
         "top_exact": float(at_best[np.arange(n), pick].mean()),
         "top_within_tie": float((picked >= (1.0 - tie) * best - 1e-12).mean()),
         "gap_over_20": float((gap > 0.2).mean()),
-        "gap_50_near_perfect": float((near[:, 0] & (gap >= 0.5 - 1e-12)).mean()),
+        "gap_50_near_perfect": float((near & (gap >= 0.5 - 1e-12)).mean()),
         "tied_top": float((at_best.sum(axis=1) >= 2).mean()),
         "all_equal": float(at_best.all(axis=1).mean()),
         "top_exact_by_exit": at_best.mean(axis=0).tolist(),
         "top_within_tie_by_exit": (true >= (1.0 - tie) * best[:, None] - 1e-12).mean(axis=0).tolist(),
         "gap_over_20_by_exit": (gaps > 0.2).mean(axis=0).tolist(),
-        "gap_50_near_perfect_by_exit": (near & (gaps >= 0.5 - 1e-12)).mean(axis=0).tolist(),
+        "gap_50_near_perfect_by_exit": (near[:, None] & (gaps >= 0.5 - 1e-12)).mean(axis=0).tolist(),
         "tie": tie,
         "near_perfect": near_perfect,
         "spearman_all_pairs": spearman(q.reshape(-1), true.reshape(-1)),

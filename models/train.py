@@ -629,6 +629,7 @@ def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes, baselines: dict[s
         for k, name in enumerate(refs):
             refs[name][i] = score[len(exits) + k]
     pick = np.argmax(q, axis=1)  # first maximum: earliest exit on ties
+    selection = exit_selection_diagnostics(q, true)
     pred_np = comps_pred.numpy()
     rows = {f"exit {l}": {"score": 100 * float(true[:, j].mean()), "q_mean": float(q[:, j].mean()),
                           "q_spearman": spearman(q[:, j], true[:, j]),
@@ -643,8 +644,8 @@ def validate(model: AdaptiveWAM, feats: SceneFeatures, scenes, baselines: dict[s
         "best_q_exit": 100 * float(true[np.arange(n), pick].mean()),
         "best_q_exit_histogram": {str(l): int((pick == j).sum()) for j, l in enumerate(exits)},
         "oracle_exit": 100 * float(true.max(axis=1).mean()),
-        "q_spearman_all": spearman(q.reshape(-1), true.reshape(-1)),
-        "exit_selection": exit_selection_diagnostics(q, true),
+        "q_spearman_all": selection["spearman_all_pairs"],
+        "exit_selection": selection,
         "scorer_all": scorer_diagnostics(pred_np.reshape(-1, len(COMPONENTS)), comps_true.reshape(-1, len(COMPONENTS))),
         "q_range": [float(q.min()), float(q.max())],
         "components": list(COMPONENTS),
