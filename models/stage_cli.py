@@ -247,5 +247,12 @@ def _video(args, model, train, val, state_file):
                             stop_after=args.stop_after, stop_file=stop_file_path(args.out))
     metrics = validation_loss(model, val_data, model.cfg.noise, sigma_indices=(5, 17, 30))
     metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val], guidance=args.guidance)
-    keys = [k for k in model.state_dict() if k.startswith(("image_encoder.", "backbone.", "text_encoder."))]
+    # the overlay keeps everything --init carried (a trained planner's heads and scorer too: they were trained
+    # on the features before this run, and say so in the message below)
+    carried = _overlay_keys(args.init)
+    keys = [k for k in model.state_dict() if k in carried or k.startswith(("image_encoder.", "backbone.", "text_encoder."))]
+    stale = sorted({k.split(".")[0] for k in carried if not k.startswith(("image_encoder.", "backbone.", "text_encoder."))})
+    if stale:
+        print(f"note: {', '.join(stale)} of --init carried on unchanged; they were trained on the world model before "
+              "this run (retrain them on the new one: --stage heads / scorer)", flush=True)
     return dataclasses.asdict(cfg), log, metrics, keys, done

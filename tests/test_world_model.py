@@ -295,6 +295,25 @@ def test_decoder_only_stage_writes_the_init_model_with_a_new_decoder(tmp_path):
         assert imagine[key]["copy_current_psnr_db"] == round(psnr(scene.camera, truth[k + 1]), 3)
 
 
+def test_video_stage_continues_a_trained_planners_world_model_and_keeps_the_rest(tmp_path):
+    """--stage video from a checkpoint that also carries heads and a scorer: the overlay it writes keeps them
+    (it used to refuse to save after the whole run, the heads differing from the base)."""
+    from models.checkpoint import load_checkpoint
+
+    init = ROOT / "models" / "default" / "tiny-default.safetensors"
+    out = tmp_path / "world.safetensors"
+    proc = subprocess.run([sys.executable, "-m", "awam", "train", "--stage", "video", "--init", str(init),
+                           "--steps", "2", "--batch", "2", "--scenes", str(FIXTURES), "--max-scenes", "2",
+                           "--val", str(FIXTURES), "--val-from", "2", "--max-val", "1", "--imagine-val", "1",
+                           "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "heads, scorer of --init carried on unchanged" in proc.stdout
+    a, b = load_checkpoint(init).state_dict(), load_checkpoint(out).state_dict()
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert any(k.startswith("backbone.blocks.") for k in changed)
+    assert all(k.startswith(("backbone.", "text_encoder.")) for k in changed), sorted(changed)[:5]
+
+
 def test_the_video_block_carries_the_model_configs_guidance():
     from export.bundle_writer import video_block
     from models.config import tiny, wan22_ti2v_5b
