@@ -249,9 +249,10 @@ def _video(args, model, train, val, state_file):
     metrics["imagine"] = imagine_metrics(model, val[:args.imagine_val], guidance=args.guidance)
     # the overlay keeps everything --init carried (a trained planner's heads and scorer too: they were trained
     # on the features before this run, and say so in the message below)
+    world = ("image_encoder.", "backbone.", "text_encoder.")
     carried = _overlay_keys(args.init)
-    keys = [k for k in model.state_dict() if k in carried or k.startswith(("image_encoder.", "backbone.", "text_encoder."))]
-    stale = sorted({k.split(".")[0] for k in carried if not k.startswith(("image_encoder.", "backbone.", "text_encoder."))})
+    keys = [k for k in model.state_dict() if k in carried or k.startswith(world)]
+    stale = sorted({k.split(".")[0] for k in carried if not k.startswith(world)})
     if stale:
         print(f"note: {', '.join(stale)} of --init carried on unchanged; they were trained on the world model before "
               "this run (retrain them on the new one: --stage heads / scorer)", flush=True)
