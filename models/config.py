@@ -115,7 +115,7 @@ class HeadConfig:
     start_noise_scale: float = 1.0
     """The DDIM start is x_T = start_noise_scale * noise_init (a sampling temperature on the start only; 1:
     ReCogDrive's N(0, I) start). Below 1 the sampler starts nearer the prior's plan (the centre of the
-    target box), which pays when the prior is already good (models/default/README.md); GRPO's rollouts
+    target box), which pays when the prior is already good (models/default/experiments.md); GRPO's rollouts
     start from the same scaled draw. Part of the head graph, so the runtime's draws are unchanged."""
     # Min-max normalisation to [-1, 1] (NAVSIM statistics): x, y, heading. The box of the trajectories
     # themselves (the scorer's input scaling; the head's target box when target == "absolute").
@@ -161,7 +161,7 @@ class HeadConfig:
     """Divisors of ego_status [8] and history [12] before their encoders (1: the raw metres, m/s and
     radians, as ReCogDrive feeds them, and as every preset does today). EGO_MLP_INPUT_SCALE is the
     ego-status MLP's choice; with it one B22 head scored 84.2 against 81.4 raw on the selection val scenes,
-    but the full six-head recipe at 3,000 steps scored lower than the raw default (models/default/README.md),
+    but the full six-head recipe at 3,000 steps scored lower than the raw default (models/default/experiments.md),
     so the tiny preset keeps 1."""
 
     def __post_init__(self) -> None:
@@ -391,7 +391,7 @@ def wan22_real_width(num_layers: int = 30, exits: tuple[int, ...] = (5, 9, 15, 1
 
 
 def tiny_road() -> AWAMConfig:
-    """The tiny preset with the road-prior heads (models/default/README.md, "The road prior in a tenth of
+    """The tiny preset with the road-prior heads (models/default/experiments.md, "The road prior in a tenth of
     the box"): every head's prior is the ego-status MLP given a road readout of its own exit tokens
     (target "road-mlp-residual"), the DiT corrects it within a tenth of the constant-velocity residual box
     (x -4.2 ... 1.8 m, y +-2.5 m, heading +-0.18 rad), and DDIM starts at a quarter of the plan noise. Every

@@ -1,7 +1,7 @@
 """A camera-informed prior for the heads (target "road-mlp-residual"): the ego-status MLP given, beside the
 ego state, an estimate of the road ahead that a small readout takes from the head's own exit tokens.
 
-Why (models/default/README.md, "What the features lack"): the one thing the ego state lacks that
+Why (models/default/experiments.md, "What the features lack"): the one thing the ego state lacks that
 generalises at 3,000 scenes is the road layout ahead, and a planner that is given a good estimate of it
 beats the ego state alone, while heads that read the tokens freely memorise the train scenes. So the prior
 is made to read only the road: `RoadReadout` maps the exit tokens to the lane offsets of

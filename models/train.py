@@ -62,7 +62,7 @@ class TrainConfig:
     """Gaussian noise added to the frozen exit features of every actor batch, as a multiple of each exit's
     feature std over the training scenes (drawn from the training generator). Regularises the heads: without
     it they memorise scenes by their features (train PDMS 88, val 72 on 1,500 scenes) instead of reading
-    the ego state and the scene (`models/default/README.md`)."""
+    the ego state and the scene (`models/default/experiments.md`)."""
     ema_decay: float = 0.0
     """Exponential moving average of the head weights, updated after every actor step (ema <- d ema +
     (1 - d) w, DiT's recipe); with d > 0 the scorer pool's head samples and the written heads are the
