@@ -236,12 +236,15 @@ def overlay_base(path: str | os.PathLike, default: str | None) -> str | None:
     return base if isinstance(base, str) else default
 
 
-def check_rebase(path: str | os.PathLike, preset_name: str) -> str:
+def check_rebase(path: str | os.PathLike, preset_name: str, part: str = "head") -> str:
     """Refuse (CheckpointError), from the header and the configs alone, a rebase of the checkpoint at `path`
     onto `preset_name` that `rebase_checkpoint` would refuse; return the new base spec (the seed of the
-    checkpoint's own base, 0 for a full checkpoint)."""
+    checkpoint's own base, 0 for a full checkpoint). `part` is what the preset may change: "head" (the
+    heads' config) or "scorer.ep_form" (how the scorer reads EP; the modules are the same)."""
     import dataclasses
 
+    if part not in REBASE_PARTS:
+        raise ValueError(f"rebase part must be one of {REBASE_PARTS}, got {part!r}")
     path = Path(path)
     try:
         target = preset(preset_name)
@@ -250,26 +253,34 @@ def check_rebase(path: str | os.PathLike, preset_name: str) -> str:
     old_cfg = read_header(path)[0]
     old_base = overlay_base(path, None)
     seed = parse_random_init(old_base)[1] if old_base else 0
-    same_head = dataclasses.replace(target, head=old_cfg.head, name=old_cfg.name)
-    if same_head != old_cfg:
+    if part == "head":
+        same = dataclasses.replace(target, head=old_cfg.head, name=old_cfg.name)
+    else:
+        same = dataclasses.replace(target, name=old_cfg.name,
+                                   scorer=dataclasses.replace(target.scorer, ep_form=old_cfg.scorer.ep_form))
+    if same != old_cfg:
         fields = [f.name for f in dataclasses.fields(old_cfg)
-                  if getattr(same_head, f.name) != getattr(old_cfg, f.name)]
+                  if getattr(same, f.name) != getattr(old_cfg, f.name)]
         raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
-                              f"('{old_cfg.name}') in {', '.join(fields)}, not only in head; it cannot carry "
+                              f"('{old_cfg.name}') in {', '.join(fields)}, not only in {part}; it cannot carry "
                               "the checkpoint's tensors")
     return f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
 
 
-def rebase_checkpoint(path: str | os.PathLike, preset_name: str,
-                      replaced_prefix: str = "heads.") -> tuple[AdaptiveWAM, str, list[str]]:
+REBASE_PARTS = ("head", "scorer.ep_form")
+
+
+def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str | None = "heads.",
+                      part: str = "head") -> tuple[AdaptiveWAM, str, list[str]]:
     """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
     the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
     are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
     a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
     spec, the carried keys). Refuses (CheckpointError, `check_rebase`) a preset that differs elsewhere,
-    naming the fields, before anything is built."""
-    base = check_rebase(path, preset_name)
-    carried = sorted(k for k in read_header(path)[1] if not k.startswith(replaced_prefix))
+    naming the fields, before anything is built. With part "scorer.ep_form" and replaced_prefix None
+    every tensor is carried (`awam train --stage scorer --preset`)."""
+    base = check_rebase(path, preset_name, part)
+    carried = sorted(k for k in read_header(path)[1] if replaced_prefix is None or not k.startswith(replaced_prefix))
     model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)
     state = load_checkpoint(path).state_dict()
     model.load_state_dict({k: state[k] for k in carried}, strict=False)

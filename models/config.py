@@ -199,6 +199,7 @@ class HeadConfig:
 HEAD_TARGETS = ("absolute", "cv-residual", "ego-mlp-residual", "road-mlp-residual")
 HEAD_PREDICTIONS = ("eps", "sample")
 PLAN_FITS = ("none", "kinematic-cubic")
+SCORER_EP_FORMS = ("logit", "ratio")
 
 
 @dataclass(frozen=True)
@@ -221,8 +222,19 @@ class ScorerConfig:
     traj_hidden: int = 256
     head_hidden: int = 256
     eps: float = 1e-6
+    ep_form: str = "logit"
+    """How the EP component is read from its head (models/scorer.py, TrajectoryScorer). "logit": the sigmoid of
+    the head's output, like every other component (the paper's scorer). "ratio": NAVSIM's own ratio,
+    EP = min(1, p / ref), with p the plan's forward progress (its last pose's x, m) and ref the reference's
+    progress that the head predicts as a correction to the plan's own start speed; the inputs (the image
+    feature and the plan) and the modules are the same (models/default/experiments.md, "The scorer's EP
+    as NAVSIM's ratio")."""
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    def __post_init__(self) -> None:
+        if self.ep_form not in SCORER_EP_FORMS:
+            raise ValueError(f"scorer.ep_form must be one of {SCORER_EP_FORMS}, got {self.ep_form!r}")
 
 
 @dataclass(frozen=True)
@@ -403,7 +415,16 @@ def tiny_road() -> AWAMConfig:
         prior_residual_range=(6.0, 5.0, 0.36), start_noise_scale=0.25))
 
 
-PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "wan2.2-ti2v-5b": wan22_ti2v_5b,
+def tiny_road_ep_ratio() -> AWAMConfig:
+    """tiny-road with the scorer's EP read as NAVSIM's ratio (scorer.ep_form "ratio"). The modules, and so
+    the random-init base tensors of a seed, are tiny-road's: a tiny-road checkpoint's scorer refit can be
+    written on this base."""
+    base = tiny_road()
+    return dataclasses.replace(base, name="tiny-road-ep-ratio",
+                               scorer=dataclasses.replace(base.scorer, ep_form="ratio"))
+
+
+PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "tiny-road-ep-ratio": tiny_road_ep_ratio, "wan2.2-ti2v-5b": wan22_ti2v_5b,
            "wan2.2-ti2v-5b-standin": wan22_real_width}
 
 

@@ -17,6 +17,13 @@ import torch.nn.functional as F
 
 from models.config import COMPONENTS, AWAMConfig, ScorerConfig
 
+EP_INDEX = COMPONENTS.index("ep")
+PROGRESS_THRESHOLD_M = 5.0
+"""NAVSIM's EP threshold (scorer v1.1 L49; scenes.evaluator.PROGRESS_THRESHOLD_M): EP is 1 where the best
+progress is at most this."""
+REFERENCE_SCALE_M = 10.0
+"""The ratio-form EP head's output unit: metres of reference progress per unit (models.config ep_form)."""
+
 
 class LayerScale(nn.Module):
     def __init__(self, dim: int, init_values: float = 1.0):
@@ -160,6 +167,11 @@ class TrajectoryScorer(nn.Module):
     The trajectory [8, 3] (metres/radians) is min-max normalised with the head's NAVSIM statistics,
     flattened to 24 values and embedded by a two-layer MLP; each component has its own two-layer head on
     concat[image feature, trajectory embedding].
+
+    With `scorer.ep_form == "ratio"` the EP head's output o is not a logit: it reads the reference's
+    progress ref = T v + REFERENCE_SCALE_M o (m), v = x_1 / dt the plan's start speed from its first pose
+    and T the horizon (s), and EP = min(1, max(x_T, 0) / ref) where ref > PROGRESS_THRESHOLD_M, else 1
+    (NAVSIM's ratio with the plan's forward progress x_T, its last pose's x, for the route progress).
     """
 
     def __init__(self, cfg: AWAMConfig):
@@ -176,6 +188,9 @@ class TrajectoryScorer(nn.Module):
             for name in COMPONENTS})
         self.register_buffer("norm_min", torch.tensor(hc.norm_min, dtype=torch.float32), persistent=False)
         self.register_buffer("norm_range", torch.tensor(hc.norm_range, dtype=torch.float32), persistent=False)
+        self.ep_form = sc.ep_form
+        self.pose_interval_s = hc.pose_interval_s
+        self.horizon_s = hc.horizon * hc.pose_interval_s
 
     def image_feature(self, image: torch.Tensor) -> torch.Tensor:
         """ImageNet-normalised RGB [B, 3, height, width] -> [B, 2 * embed_dim] = [CLS, mean patch token]."""
@@ -195,9 +210,27 @@ class TrajectoryScorer(nn.Module):
         joint = torch.cat([feature[:, None, :].expand(-1, n, -1), self.traj_mlp(x)], dim=-1)
         return torch.cat([head(joint) for head in self.heads.values()], dim=-1)
 
+    def reference_progress(self, ep_output: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
+        """Ratio form: the reference's progress [...] (m) from the EP head's output [...] and the plans
+        [..., 8, 3] it scored."""
+        start_speed = traj[..., 0, 0] / self.pose_interval_s
+        return self.horizon_s * start_speed + REFERENCE_SCALE_M * ep_output
+
+    def ratio_ep(self, reference_m: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
+        """EP [...] in [0, 1] of plans [..., 8, 3] against the reference's progress [...] (m)."""
+        progress = traj[..., -1, 0].clamp_min(0.0)
+        ratio = (progress / reference_m.clamp_min(PROGRESS_THRESHOLD_M)).clamp_max(1.0)
+        return torch.where(reference_m > PROGRESS_THRESHOLD_M, ratio, torch.ones_like(ratio))
+
     def components(self, feature: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
-        """sigmoid(score_logits): predicted nc, dac, ddc, ttc, ep, comf in [0, 1]."""
-        return torch.sigmoid(self.score_logits(feature, traj))
+        """Predicted nc, dac, ddc, ttc, ep, comf in [0, 1]: sigmoid(score_logits), the EP slot in the ratio
+        form read by `ratio_ep` instead. Shapes as `score_logits`."""
+        out = self.score_logits(feature, traj)
+        probs = torch.sigmoid(out)
+        if self.ep_form != "ratio":
+            return probs
+        ep = self.ratio_ep(self.reference_progress(out[..., EP_INDEX], traj), traj)
+        return torch.cat([probs[..., :EP_INDEX], ep[..., None], probs[..., EP_INDEX + 1:]], dim=-1)
 
 
 def count_params(module: nn.Module) -> int:

@@ -17,6 +17,10 @@ Two modes:
   forward serves 11 + E rows. The encoder has its own learning rate (`encoder_lr`), linearly warmed up over
   the first `warmup` steps (the trajectory part starts at its full lr).
 Resumable in both modes (`refit_scorer`'s state_file).
+
+A scorer whose config reads EP as NAVSIM's ratio (`scorer.ep_form == "ratio"`, models/scorer.py) is refit on
+`refit_loss`: the other five components' BCE plus the EP head's reference progress regressed on each scene's
+PDM-Closed progress (`reference_targets`).
 """
 from __future__ import annotations
 
@@ -64,6 +68,44 @@ def candidate_table(model, feats, scenes, seed: int, progress=None) -> tuple[tor
     return torch.from_numpy(np.stack(trajs)), torch.from_numpy(np.stack(targets))
 
 
+def reference_targets(scenes) -> torch.Tensor:
+    """float32 [N]: each scene's EP reference progress times its NC and DAC (m), what NAVSIM's EP divides by
+    (scenes.evaluator.pdms_scores' `best` without the plan's own term); the ratio-form EP head's target."""
+    from scenes.evaluator import reference_metrics, release_geometry
+
+    values = []
+    for scene in scenes:
+        ref = reference_metrics(scene)  # cached on the scene by the candidates' evaluation
+        release_geometry(scene)
+        values.append(ref["progress"] * ref["nc"] * ref["dac"])
+    return torch.tensor(values, dtype=torch.float32)
+
+
+def refit_loss(scorer: TrajectoryScorer, out: torch.Tensor, traj: torch.Tensor, target: torch.Tensor,
+               reference: torch.Tensor | None, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """The refit's loss on scorer outputs `out` [..., 6] of plans `traj` [..., 8, 3] with evaluator labels
+    `target` [..., 6]. Logit form: scorer_bce. Ratio form: scorer_bce over the five other components
+    (weights `weight` without EP) plus the smooth-L1 (beta 1 m) of the predicted reference progress against
+    `reference` [...] (m, broadcast over the scene's candidates), divided by REFERENCE_SCALE_M."""
+    from models.scorer import EP_INDEX, REFERENCE_SCALE_M
+    from models.train import scorer_bce
+
+    if scorer.ep_form != "ratio":
+        return scorer_bce(out, target, weight)
+    keep = [i for i in range(out.shape[-1]) if i != EP_INDEX]
+    bce = scorer_bce(out[..., keep], target[..., keep], None if weight is None else weight[keep])
+    predicted = scorer.reference_progress(out[..., EP_INDEX], traj)
+    return bce + F.smooth_l1_loss(predicted, reference.expand_as(predicted), beta=1.0) / REFERENCE_SCALE_M
+
+
+@torch.no_grad()
+def restart_ep_head(scorer: TrajectoryScorer) -> None:
+    """Zero the EP head's output layer: in the ratio form it then reads ref = T v (the plan's own start speed
+    held over the horizon), the start of a refit that changes the form (`awam train --stage scorer --preset`)."""
+    scorer.heads["ep"][-1].weight.zero_()
+    scorer.heads["ep"][-1].bias.zero_()
+
+
 def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_encoder: bool = False,
                  encoder_lr: float = 3e-4, scenes_per_step: int = 32, warmup: int = 100, state_file=None,
                  save_every: int = 100, stop_after: int | None = None, stop_file=None, resume_key: str = "",
@@ -71,7 +113,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     """Refit the scorer on `scenes` for `steps` updates (AdamW, TrainConfig's scorer lr and weight decay, no
     gradient clipping); the module's docstring gives the two modes. The model's other tensors are
     untouched. Returns the refit's summary for the record: pool BCE (over every candidate, at the current
-    encoder) before and after, and `steps_done`.
+    encoder; in the ratio form the `refit_loss`) before and after, and `steps_done`.
 
     Resumable (models.train_state.run_loop, stage "scorer"): with `state_file` a resume point is written every
     `save_every` steps and where the call ends (`stop_after` total steps, or `stop_file` appearing); the same
@@ -79,7 +121,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     scenes) and every setting, so another start is refused rather than mixed. The candidate table is
     rebuilt on resume: it depends only on the heads, the scenes and `seed`, none of which the refit moves."""
     from models.train import (ScorerObjective, TrainConfig, component_weight_table, component_weight_vector,
-                              scene_features, scorer_bce)
+                              scene_features)
     from models.train_state import run_loop
 
     if steps < 1 or scenes_per_step < 1 or warmup < 0 or not encoder_lr > 0:
@@ -90,6 +132,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     feats = scene_features(model, scenes)
     traj, target = candidate_table(model, feats, scenes, seed, progress)
     n, k = traj.shape[:2]
+    reference = reference_targets(scenes)[:, None] if scorer.ep_form == "ratio" else None
     images = scorer_images(model, scenes) if train_encoder else None
 
     def current_features() -> torch.Tensor:
@@ -98,7 +141,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
     def pool_loss() -> float:
         with torch.no_grad():
             logits = scorer.score_logits(current_features(), traj)
-            return round(float(F.binary_cross_entropy_with_logits(logits, target)), 5)
+            return round(float(refit_loss(scorer, logits, traj, target, reference)), 5)
 
     params = {f"scorer.{name}": p for name, p in scorer.named_parameters()
               if train_encoder or not name.startswith("encoder.")}
@@ -111,7 +154,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
         """The trajectory part at the scorer lr; the ViT at encoder_lr after a linear warm-up."""
         return [tc.scorer_lr] + ([encoder_lr * min(1.0, (step + 1) / max(warmup, 1))] if train_encoder else [])
 
-    objective = ScorerObjective(scorer, weight)
+    objective = ScorerObjective(scorer, weight) if reference is None else None
     flat_scene = torch.arange(n).repeat_interleave(k)
     flat_traj, flat_target = traj.reshape(n * k, *traj.shape[2:]), target.reshape(n * k, -1)
 
@@ -119,12 +162,19 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
         if train_encoder:  # every candidate of scenes_per_step scenes, on their ViT features
             idx = torch.randint(0, n, (scenes_per_step,), generator=generator)
             logits = scorer.score_logits(scorer.image_feature(images[idx]), traj[idx])
-            return scorer_bce(logits, target[idx], weight), {}
+            return refit_loss(scorer, logits, traj[idx], target[idx], None if reference is None else reference[idx],
+                              weight), {}
         rows = torch.randint(0, n * k, (tc.scorer_batch,), generator=generator)
+        if reference is not None:
+            out = scorer.score_logits(feats.scorer_feature[flat_scene[rows]], flat_traj[rows][:, None])[:, 0]
+            return refit_loss(scorer, out, flat_traj[rows], flat_target[rows], reference[flat_scene[rows], 0],
+                              weight), {}
         return objective(feats.scorer_feature[flat_scene[rows]], flat_traj[rows], flat_target[rows]), {}
 
     settings = {"steps": steps, "seed": seed, "lr": tc.scorer_lr, "weight_decay": tc.weight_decay,
                 "batch": scenes_per_step * k if train_encoder else tc.scorer_batch, "train_encoder": train_encoder}
+    if scorer.ep_form != "logit":  # only when set, so resume points written before the option stay valid
+        settings["ep_form"] = scorer.ep_form
     if train_encoder:
         settings.update({"encoder_lr": encoder_lr, "scenes_per_step": scenes_per_step, "warmup": warmup})
     if component_weights:  # only when set, so resume points written before the option stay valid

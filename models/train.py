@@ -372,6 +372,9 @@ class ScorerObjective(nn.Module):
 
     def __init__(self, scorer: nn.Module, weight: torch.Tensor | None = None):
         super().__init__()
+        if getattr(scorer, "ep_form", "logit") != "logit":
+            raise ValueError(f"the joint scorer objective trains the logit-form EP only (scorer.ep_form "
+                             f"{scorer.ep_form!r}); refit that scorer with `awam train --stage scorer`")
         self.scorer = scorer
         self.weight = weight
 

@@ -68,7 +68,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", metavar="NAME", default=None,
                         help="--stage heads: carry --init onto the random-init base of this preset before training "
                              "its heads, e.g. tiny-road (the road-prior heads) for a tiny world model; the preset "
-                             "may differ from --init's config in its head only; --init's heads are not carried")
+                             "may differ from --init's config in its head only; --init's heads are not carried. "
+                             "--stage scorer: carry all of --init onto a preset that reads the scorer's EP in "
+                             "another form (scorer.ep_form, e.g. tiny-road-ep-ratio) and refit the scorer in it; "
+                             "the EP head's output layer restarts at zero")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--plan-seed", type=int, default=0, metavar="S",
@@ -99,6 +102,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "images; without it only the trajectory MLP and component heads move")
     parser.add_argument("--encoder-lr", type=float, default=3e-4, metavar="LR",
                         help="scorer with --train-scorer-encoder: the ViT's peak learning rate (default: 3e-4)")
+    parser.add_argument("--encoder-warmup", type=int, default=100, metavar="N",
+                        help="scorer with --train-scorer-encoder: steps of the ViT's linear lr warm-up (default: 100)")
     parser.add_argument("--scorer-component-weight", action="append", default=None, metavar="NAME=W",
                         help="--stage scorer: weigh component NAME (nc, dac, ddc, ttc, ep, comf) by W in the refit's "
                              "BCE; repeatable; the weights are scaled to mean 1 (default: all 1)")
@@ -149,8 +154,9 @@ def _check(args) -> None:
         raise ValueError("--save-every, --stop-after and --imagine-val must be >= 1")
     if args.stage in ("grpo", "eval", "scorer", "lora") and not args.init:
         raise ValueError(f"--stage {args.stage} needs --init CKPT")
-    if args.preset is not None and (args.stage != "heads" or not args.init):
-        raise ValueError("--preset belongs to --stage heads with --init CKPT (it carries --init onto that preset)")
+    if args.preset is not None and (args.stage not in ("heads", "scorer") or not args.init):
+        raise ValueError("--preset belongs to --stage heads or scorer with --init CKPT (it carries --init onto "
+                         "that preset)")
     if args.latent_noise < 0 or (args.guidance is not None and not args.guidance >= 0):
         raise ValueError("--latent-noise and --guidance must be >= 0")
     if args.val_from < 0:
@@ -163,6 +169,8 @@ def _check(args) -> None:
         raise ValueError("--final-scorer-steps and --seed must be >= 0 and --lr > 0")
     if not args.encoder_lr > 0:
         raise ValueError(f"--encoder-lr must be > 0, got {args.encoder_lr}")
+    if args.encoder_warmup < 0:
+        raise ValueError(f"--encoder-warmup must be >= 0, got {args.encoder_warmup}")
     if args.train_scorer_encoder and args.stage != "scorer":
         raise ValueError("--train-scorer-encoder belongs to --stage scorer")
     if args.scorer_component_weight and args.stage != "scorer":
@@ -236,7 +244,7 @@ def run(args) -> int:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if args.preset:  # refuse a preset that cannot carry --init before loading scenes
         try:
-            check_rebase(args.init, args.preset)
+            check_rebase(args.init, args.preset, _rebase_part(args))
         except (CheckpointError, OSError) as exc:
             print(f"awam train: {exc}", file=sys.stderr)
             return 2
@@ -272,9 +280,18 @@ def run(args) -> int:
     if args.init:
         try:
             if args.preset:
-                model, base, init_keys = rebase_checkpoint(args.init, args.preset)
-                print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; "
-                      "heads from its random init", flush=True)
+                if args.stage == "scorer":
+                    model, base, init_keys = rebase_checkpoint(args.init, args.preset, None, _rebase_part(args))
+                    from models.scorer_fit import restart_ep_head
+
+                    if read_header_metadata(args.init)[0].scorer.ep_form != model.cfg.scorer.ep_form:
+                        restart_ep_head(model.scorer)
+                    print(f"--preset {args.preset}: all {len(init_keys)} tensors of {args.init} carried onto {base}; "
+                          f"scorer EP form {model.cfg.scorer.ep_form!r}", flush=True)
+                else:
+                    model, base, init_keys = rebase_checkpoint(args.init, args.preset)
+                    print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; "
+                          "heads from its random init", flush=True)
             else:
                 model = load_checkpoint(args.init)
                 init_keys = sorted(read_header_metadata(args.init)[1])
@@ -431,6 +448,11 @@ def component_weights(args) -> dict[str, float] | None:
     return weights
 
 
+def _rebase_part(args) -> str:
+    """What --preset may change in --init's config: the heads (--stage heads), the scorer's EP form (scorer)."""
+    return "scorer.ep_form" if args.stage == "scorer" else "head"
+
+
 def _run_scorer(args, model, base, init_keys, train_scenes, val_scenes, baselines, val_feats, start) -> int:
     """--stage scorer: models.scorer_fit.refit_scorer on the first --head-sample-scenes training scenes, then
     the val table (with the val scenes' image features recomputed when the ViT trained); writes an overlay
@@ -452,7 +474,8 @@ def _run_scorer(args, model, base, init_keys, train_scenes, val_scenes, baseline
     scenes = train_scenes[:args.head_sample_scenes]
     refit, code = run_resumable(
         state_path(args.out), refit_scorer, model, scenes, args.final_scorer_steps, args.seed, progress,
-        train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr, state_file=state_path(args.out),
+        train_encoder=args.train_scorer_encoder, encoder_lr=args.encoder_lr, warmup=args.encoder_warmup,
+        state_file=state_path(args.out),
         save_every=args.save_every, stop_after=args.stop_after, stop_file=stop_file_path(args.out),
         resume_key=start_identity(model, scenes), component_weights=component_weights(args))
     if code is not None:
@@ -472,7 +495,7 @@ def _run_scorer(args, model, base, init_keys, train_scenes, val_scenes, baseline
               "scorer": refit, "train_scenes": {"dir": str(args.scenes), "count": len(train_scenes)},
               "val_scenes": {"dir": str(args.val), "count": len(val_scenes), "from": args.val_from},
               "val_metrics": metrics, "seconds": round(time.perf_counter() - start, 1),
-              "checkpoint_bytes": out.stat().st_size}
+              "checkpoint_bytes": out.stat().st_size, **({"preset": args.preset} if args.preset else {})}
     record_path = Path(args.record) if args.record else out.with_suffix(".json")
     record_path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     print(format_metrics(metrics))

@@ -104,3 +104,131 @@ def test_gamma_composition_numpy_and_torch():
         q_value(np.ones(5), g)
     with pytest.raises(ValueError, match="unknown component"):
         q_value(comps, GammaConfig(multiplicative=("speed",)))
+
+
+def _constant_speed_plans(speeds) -> torch.Tensor:
+    """[len(speeds), 8, 3] straight plans at constant speed (m/s), poses every 0.5 s."""
+    t = torch.arange(1, 9, dtype=torch.float32) * 0.5
+    plans = torch.zeros(len(speeds), 8, 3)
+    plans[..., 0] = torch.tensor(speeds, dtype=torch.float32)[:, None] * t
+    return plans
+
+
+def test_ratio_ep_form_reads_navsims_ratio_and_keeps_the_other_components():
+    """scorer.ep_form "ratio": EP = min(1, x_T / ref) with ref = T v + 10 o (o the EP head's output, v the
+    plan's start speed x_1 / dt), 1 where ref <= 5 m; the other five components are the logit form's."""
+    from models.config import tiny_road, tiny_road_ep_ratio
+    from models.scorer import EP_INDEX, PROGRESS_THRESHOLD_M, REFERENCE_SCALE_M
+    from scenes.evaluator import PROGRESS_THRESHOLD_M as NAVSIM_THRESHOLD_M
+
+    assert PROGRESS_THRESHOLD_M == NAVSIM_THRESHOLD_M
+    with pytest.raises(ValueError, match="ep_form"):
+        dataclasses.replace(tiny().scorer, ep_form="softmax")
+    torch.manual_seed(3)
+    ratio = TrajectoryScorer(tiny_road_ep_ratio()).eval()
+    plain = TrajectoryScorer(tiny_road()).eval()
+    plain.load_state_dict(ratio.state_dict())
+    feature = torch.randn(2, ratio.feature_dim)
+    plans = torch.stack([_constant_speed_plans([0.0, 1.0, 8.0, 20.0, 30.0])] * 2)
+    plans[1, :, 4:, 0] *= 0.8  # the second frame's plans slow down after 2 s
+    with torch.no_grad():
+        out = ratio.score_logits(feature, plans)
+        comps = ratio.components(feature, plans)
+        reference = 4.0 * plans[..., 0, 0] / 0.5 + REFERENCE_SCALE_M * out[..., EP_INDEX]
+        expected = torch.where(reference > 5.0, (plans[..., -1, 0] / reference.clamp_min(5.0)).clamp_max(1.0),
+                               torch.ones_like(reference))
+        torch.testing.assert_close(comps[..., EP_INDEX], expected)
+        keep = [i for i in range(6) if i != EP_INDEX]
+        torch.testing.assert_close(comps[..., keep], plain.components(feature, plans)[..., keep])
+        torch.testing.assert_close(ratio.components(feature[1], plans[1]), comps[1])
+        # a zero EP head reads ref = T v: a constant-speed plan is at the reference (EP 1), a slowing one below
+        ratio.heads["ep"][2].weight.zero_()
+        ratio.heads["ep"][2].bias.fill_(1.0)  # ref = T v + 10 m
+        ep = ratio.components(feature, plans)[..., EP_INDEX]
+        speeds = torch.tensor([0.0, 1.0, 8.0, 20.0, 30.0])
+        ref = 4 * speeds + 10
+        torch.testing.assert_close(ep[0], torch.where(ref > 5, 4 * speeds / ref, torch.ones(5)))
+        assert torch.all(ep[1, 2:] < ep[0, 2:]) and torch.all((ep >= 0) & (ep <= 1))
+
+
+def test_ratio_form_refit_loss_regresses_the_reference_and_drops_the_ep_bce():
+    """models.scorer_fit.refit_loss: logit form = scorer_bce; ratio form = the other five components' BCE +
+    smooth-L1 of the reference progress / 10 m, so a few steps on the EP head alone fit a known reference."""
+    from models.config import tiny_road_ep_ratio
+    from models.scorer import EP_INDEX
+    from models.scorer_fit import refit_loss
+    from models.train import scorer_bce
+
+    torch.manual_seed(4)
+    scorer = TrajectoryScorer(tiny_road_ep_ratio())
+    feature = torch.randn(4, scorer.feature_dim)
+    plans = torch.stack([_constant_speed_plans([5.0, 10.0, 15.0])] * 4)
+    target = torch.rand(4, 3, 6)
+    reference = torch.tensor([20.0, 40.0, 60.0, 80.0])[:, None]
+    out = scorer.score_logits(feature, plans)
+    keep = [i for i in range(6) if i != EP_INDEX]
+    predicted = scorer.reference_progress(out[..., EP_INDEX], plans)
+    manual = scorer_bce(out[..., keep], target[..., keep]) + F.smooth_l1_loss(predicted, reference.expand(-1, 3)) / 10
+    assert refit_loss(scorer, out, plans, target, reference).item() == pytest.approx(manual.item(), rel=1e-6)
+    target_ep_moved = target.clone()
+    target_ep_moved[..., EP_INDEX] = 1 - target_ep_moved[..., EP_INDEX]
+    assert refit_loss(scorer, out, plans, target_ep_moved, reference).item() == pytest.approx(manual.item(), rel=1e-6)
+    optimizer = torch.optim.Adam(scorer.heads["ep"].parameters(), lr=1e-2)
+    for _ in range(300):
+        loss = refit_loss(scorer, scorer.score_logits(feature, plans), plans, target, reference)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        fitted = scorer.reference_progress(scorer.score_logits(feature, plans)[..., EP_INDEX], plans)
+    assert (fitted - reference).abs().max() < 2.0, fitted
+
+
+def test_ratio_form_scorer_graph_matches_pytorch_in_onnxruntime(tmp_path):
+    """The ratio EP is part of the exported scorer_traj graph (the runtime never sees the form): onnxruntime
+    gives PyTorch's components on plans that cover both branches (ref <= 5 m and EP clamped at 1)."""
+    import onnxruntime as ort
+
+    from export.graphs import GraphSpec, ScorerTrajGraph
+    from export.onnx_export import export_graph
+    from models.config import tiny_road_ep_ratio
+    from models.scorer import EP_INDEX
+
+    torch.manual_seed(5)
+    holder = torch.nn.Module()
+    holder.scorer = TrajectoryScorer(tiny_road_ep_ratio()).eval()
+    with torch.no_grad():  # the EP head reads ref = T v + a few cm: the standing plan has ref <= 5 m
+        holder.scorer.heads["ep"][2].weight.mul_(0.01)
+        holder.scorer.heads["ep"][2].bias.zero_()
+    spec = GraphSpec("scorer_traj", "scorer_traj", ScorerTrajGraph(holder))
+    feature = torch.randn(1, holder.scorer.feature_dim)
+    plans = _constant_speed_plans([0.0, 0.5, 6.0, 14.0, 25.0, 33.0])
+    plans[3, 4:, 0] *= 0.7
+    inputs = {"image_feature": feature, "trajectories": plans}
+    path = tmp_path / "scorer_traj.onnx"
+    export_graph(spec.module, inputs, list(spec.output_names), path, dynamic_dims=spec.dynamic_dims)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for n in (6, 2):
+        feed = {"image_feature": feature.numpy(), "trajectories": plans[:n].numpy()}
+        (got,) = session.run(None, feed)
+        with torch.no_grad():
+            want = holder.scorer.components(feature, plans[:n]).numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+        if n == 6:
+            assert want[0, EP_INDEX] == 1.0 and want[3, EP_INDEX] < 0.9  # ref <= 5 m; a plan that slows
+
+
+def test_ratio_preset_shares_tiny_roads_random_base_and_the_joint_objective_refuses_it():
+    """tiny-road-ep-ratio differs from tiny-road in scorer.ep_form (and name) only, so a seed's random-init
+    base tensors are the same (a tiny-road checkpoint's scorer refit can sit on it); the planner stage's joint
+    BCE objective, which would read the ratio head's output as a logit, refuses it."""
+    from models.checkpoint import random_init_model
+    from models.config import tiny_road, tiny_road_ep_ratio
+    from models.train import ScorerObjective
+
+    assert dataclasses.replace(tiny_road_ep_ratio(), name="tiny-road",
+                               scorer=tiny_road().scorer) == tiny_road()
+    a, b = random_init_model("tiny-road", 0).state_dict(), random_init_model("tiny-road-ep-ratio", 0).state_dict()
+    assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="logit-form EP only"):
+        ScorerObjective(TrajectoryScorer(tiny_road_ep_ratio()))

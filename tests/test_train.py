@@ -199,7 +199,7 @@ def test_cli_refuses_bad_input_before_training(tmp_path):
     for extra in (["--preset", "tiny-road"], ["--stage", "eval", "--init", "x.safetensors", "--preset", "tiny-road"]):
         bad_preset = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors")] + extra,
                                     capture_output=True, text=True, cwd=ROOT)
-        assert bad_preset.returncode == 2 and "--preset belongs to --stage heads with --init" in bad_preset.stderr
+        assert bad_preset.returncode == 2 and "--preset belongs to --stage heads or scorer with --init" in bad_preset.stderr
     wrong_preset = subprocess.run(cmd + ["--out", str(tmp_path / "m.safetensors"), "--init", str(default_checkpoint_path()),
                                          "--preset", "wan2.2-ti2v-5b"], capture_output=True, text=True, cwd=ROOT)
     assert wrong_preset.returncode == 2 and "in backbone, camera" in wrong_preset.stderr
@@ -398,6 +398,54 @@ def test_scorer_stage_trains_the_vit_with_train_scorer_encoder(tmp_path):
                             "--out", str(tmp_path / "g.safetensors")], capture_output=True, text=True, cwd=ROOT,
                            timeout=600)
     assert wrong.returncode == 2 and "--train-scorer-encoder" in wrong.stderr
+
+
+def test_scorer_stage_with_preset_refits_the_scorer_in_the_ratio_ep_form(tmp_path):
+    """--stage scorer --preset tiny-road-ep-ratio: every tensor of --init is carried onto that preset's base,
+    the EP head's output layer restarts at zero, only the scorer moves, and the written checkpoint reads EP
+    as NAVSIM's ratio (its EP within [0, 1] and different from the logit form's); a preset that differs
+    elsewhere, and --preset outside heads / scorer, are refused before any scene is read."""
+    from models.checkpoint import overlay_base
+    from models.scorer import EP_INDEX
+    from models.train import sample_exits
+
+    init = default_checkpoint_path()
+    out = tmp_path / "r.safetensors"
+    cmd = [sys.executable, "-m", "awam", "train", "--stage", "scorer", "--scenes", str(FIXTURES), "--max-scenes", "3",
+           "--val", str(FIXTURES), "--val-from", "8", "--max-val", "1", "--head-sample-scenes", "3",
+           "--final-scorer-steps", "4", "--ego-mlp-steps", "5", "--threads", "1", "--init", str(init)]
+    proc = subprocess.run(cmd + ["--preset", "tiny-road-ep-ratio", "--out", str(out)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert read_header_metadata(out)[0].scorer.ep_form == "ratio"
+    assert overlay_base(out, None) == "random-init:tiny-road-ep-ratio:0"
+    before, after = load_file(str(init)), load_file(str(out))
+    assert set(after) == set(before)
+    moved = sorted(k for k in before if not torch.equal(before[k], after[k]))
+    assert moved and all(k.startswith("scorer.") for k in moved) and "scorer.heads.ep.2.weight" in moved
+    record = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+    assert record["preset"] == "tiny-road-ep-ratio" and record["scorer"]["ep_form"] == "ratio"
+
+    model, logit = load_checkpoint(out), load_checkpoint(init)
+    val = [slim(load_scene(p)) for p in scene_paths(FIXTURES)[8:9]]
+    feats = scene_features(model, val)
+    plans = sample_exits(model, feats, torch.arange(1))
+    with torch.no_grad():
+        ratio_ep = model.scorer.components(feats.scorer_feature, plans)[..., EP_INDEX]
+        logit_ep = torch.sigmoid(model.scorer.score_logits(feats.scorer_feature, plans))[..., EP_INDEX]
+    assert torch.all((ratio_ep >= 0) & (ratio_ep <= 1)) and not torch.allclose(ratio_ep, logit_ep)
+
+    for preset, message in (("tiny", "differs from the checkpoint's config"), ("tiny-rod", "unknown preset")):
+        refused = subprocess.run(cmd + ["--preset", preset, "--out", str(tmp_path / "x.safetensors")],
+                                 capture_output=True, text=True, cwd=ROOT, timeout=600)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr[-2000:]
+    wrong = subprocess.run([a if a != "scorer" else "grpo" for a in cmd] + ["--preset", "tiny-road-ep-ratio",
+                           "--out", str(tmp_path / "g.safetensors")], capture_output=True, text=True, cwd=ROOT,
+                           timeout=600)
+    assert wrong.returncode == 2 and "--preset belongs to" in wrong.stderr
+    warmup = subprocess.run(cmd + ["--encoder-warmup", "-1", "--out", str(tmp_path / "w.safetensors")],
+                            capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert warmup.returncode == 2 and "--encoder-warmup must be >= 0" in warmup.stderr
 
 
 def test_training_features_draw_plan_noise_from_the_scene_id_not_the_simulator_seed():
