@@ -270,18 +270,24 @@ def check_rebase(path: str | os.PathLike, preset_name: str, part: str = "head") 
 REBASE_PARTS = ("head", "scorer.ep_form")
 
 
-def rebase_checkpoint(path: str | os.PathLike, preset_name: str, replaced_prefix: str | None = "heads.",
+def rebase_checkpoint(path: str | os.PathLike, preset_name: str,
                       part: str = "head") -> tuple[AdaptiveWAM, str, list[str]]:
     """Carry the checkpoint at `path` onto the random-init base of another preset whose config differs from
-    the checkpoint's in `head` (and name) only, e.g. a tiny world model onto "tiny-road" before its heads
-    are trained. Every tensor the checkpoint holds outside `replaced_prefix` is copied (the world model,
-    a trained scorer); the heads are the new base's random init. Returns (model in eval mode, the new base
-    spec, the carried keys). Refuses (CheckpointError, `check_rebase`) a preset that differs elsewhere,
-    naming the fields, before anything is built. With part "scorer.ep_form" and replaced_prefix None
-    every tensor is carried (`awam train --stage scorer --preset`)."""
+    the checkpoint's in `part` (and name) only. Returns (model in eval mode, the new base spec, the carried
+    keys). Refuses (CheckpointError, `check_rebase`) a preset that differs elsewhere, naming the fields,
+    before anything is built.
+
+    part "head", e.g. a tiny world model onto "tiny-road" before its heads are trained: every tensor outside
+    `heads.*` is copied (the world model, a trained scorer); the heads are the new base's random init.
+    part "scorer.ep_form" (`awam train --stage scorer --preset`): every tensor is copied, and when the form
+    changes the EP head's output layer restarts at zero (`TrajectoryScorer.restart_ep_head`), since its
+    output means something else."""
     base = check_rebase(path, preset_name, part)
-    carried = sorted(k for k in read_header(path)[1] if replaced_prefix is None or not k.startswith(replaced_prefix))
+    old_cfg, table = read_header(path)[:2]
+    carried = sorted(k for k in table if part != "head" or not k.startswith("heads."))
     model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)
     state = load_checkpoint(path).state_dict()
     model.load_state_dict({k: state[k] for k in carried}, strict=False)
+    if old_cfg.scorer.ep_form != model.cfg.scorer.ep_form:
+        model.scorer.restart_ep_head()
     return model.eval(), base, carried

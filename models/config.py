@@ -424,8 +424,8 @@ def tiny_road_ep_ratio() -> AWAMConfig:
                                scorer=dataclasses.replace(base.scorer, ep_form="ratio"))
 
 
-PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "tiny-road-ep-ratio": tiny_road_ep_ratio, "wan2.2-ti2v-5b": wan22_ti2v_5b,
-           "wan2.2-ti2v-5b-standin": wan22_real_width}
+PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "tiny-road-ep-ratio": tiny_road_ep_ratio,
+           "wan2.2-ti2v-5b": wan22_ti2v_5b, "wan2.2-ti2v-5b-standin": wan22_real_width}
 
 
 def preset(name: str) -> AWAMConfig:

@@ -222,6 +222,13 @@ class TrajectoryScorer(nn.Module):
         ratio = (progress / reference_m.clamp_min(PROGRESS_THRESHOLD_M)).clamp_max(1.0)
         return torch.where(reference_m > PROGRESS_THRESHOLD_M, ratio, torch.ones_like(ratio))
 
+    @torch.no_grad()
+    def restart_ep_head(self) -> None:
+        """Zero the EP head's output layer: in the ratio form it then reads ref = T v (the plan's own start
+        speed held over the horizon), the start of a refit that changes the form."""
+        self.heads["ep"][-1].weight.zero_()
+        self.heads["ep"][-1].bias.zero_()
+
     def components(self, feature: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
         """Predicted nc, dac, ddc, ttc, ep, comf in [0, 1]: sigmoid(score_logits), the EP slot in the ratio
         form read by `ratio_ep` instead. Shapes as `score_logits`."""

@@ -98,14 +98,6 @@ def refit_loss(scorer: TrajectoryScorer, out: torch.Tensor, traj: torch.Tensor, 
     return bce + F.smooth_l1_loss(predicted, reference.expand_as(predicted), beta=1.0) / REFERENCE_SCALE_M
 
 
-@torch.no_grad()
-def restart_ep_head(scorer: TrajectoryScorer) -> None:
-    """Zero the EP head's output layer: in the ratio form it then reads ref = T v (the plan's own start speed
-    held over the horizon), the start of a refit that changes the form (`awam train --stage scorer --preset`)."""
-    scorer.heads["ep"][-1].weight.zero_()
-    scorer.heads["ep"][-1].bias.zero_()
-
-
 def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_encoder: bool = False,
                  encoder_lr: float = 3e-4, scenes_per_step: int = 32, warmup: int = 100, state_file=None,
                  save_every: int = 100, stop_after: int | None = None, stop_file=None, resume_key: str = "",

@@ -280,18 +280,11 @@ def run(args) -> int:
     if args.init:
         try:
             if args.preset:
-                if args.stage == "scorer":
-                    model, base, init_keys = rebase_checkpoint(args.init, args.preset, None, _rebase_part(args))
-                    from models.scorer_fit import restart_ep_head
-
-                    if read_header_metadata(args.init)[0].scorer.ep_form != model.cfg.scorer.ep_form:
-                        restart_ep_head(model.scorer)
-                    print(f"--preset {args.preset}: all {len(init_keys)} tensors of {args.init} carried onto {base}; "
-                          f"scorer EP form {model.cfg.scorer.ep_form!r}", flush=True)
-                else:
-                    model, base, init_keys = rebase_checkpoint(args.init, args.preset)
-                    print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; "
-                          "heads from its random init", flush=True)
+                model, base, init_keys = rebase_checkpoint(args.init, args.preset, _rebase_part(args))
+                what = (f"scorer EP form {model.cfg.scorer.ep_form!r}" if args.stage == "scorer"
+                        else "heads from its random init")
+                print(f"--preset {args.preset}: {len(init_keys)} tensors of {args.init} carried onto {base}; {what}",
+                      flush=True)
             else:
                 model = load_checkpoint(args.init)
                 init_keys = sorted(read_header_metadata(args.init)[1])
