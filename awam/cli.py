@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scenes": ("scenes.cli", "generate, show and score simulated driving scenes"),
     "train": ("models.train_cli", "train the default model on generated scenes"),
     "demo": ("calibration.demo", "the main job: export, verify, trace, calibrate, plan the fixture scenes"),
+    "blend": ("models.blend_cli", "one checkpoint whose scorer blends a logit-form and a ratio-form EP reading"),
     "inspect": ("models.inspect_cli", "parameter counts and state-dict tables of a preset or checkpoint"),
     "keygen": ("runtime.keygen_cli", "write a new Ed25519 key pair for signing bundles"),
     "sign": ("calibration.sign_cli", "validate a bundle and write its detached signature"),

@@ -19,6 +19,7 @@ import torch.nn as nn
 
 from models.awam import AdaptiveWAM
 from models.config import AWAMConfig
+from models.scorer import pooled_feature
 from runtime.manifest import GRAPH_IO  # graph kind -> (input names, output names): the runtime's contract
 
 DYNAMIC_DIMS: dict[str, dict[str, dict[int, str]]] = {
@@ -116,24 +117,26 @@ class HeadGraph(nn.Module):
 
 
 class ScorerImageGraph(nn.Module):
-    """image [1, 3, Hs, Ws] ImageNet-normalised -> image_feature [1, Fs] = [CLS, mean patch token]."""
+    """image [1, 3, Hs, Ws] ImageNet-normalised -> image_feature [1, Fs] = per scorer image encoder [CLS, mean
+    patch token] (two encoders side by side in the blend EP form). Each encoder's positional embedding is
+    interpolated once here and held as a constant, so the graph has no Resize."""
 
     def __init__(self, model: AdaptiveWAM):
         super().__init__()
-        self.encoder = model.scorer.encoder
+        self.encoders = nn.ModuleList(model.scorer.image_encoders())
         with torch.no_grad():
-            pos = self.encoder.fixed_pos_embed()
-        self.register_buffer("fixed_pos_embed", pos.detach().clone())
+            for i, encoder in enumerate(self.encoders):
+                self.register_buffer(f"fixed_pos_embed_{i}", encoder.fixed_pos_embed().detach().clone())
 
     def forward(self, image):
-        tokens = self.encoder.forward_tokens(image, pos_embed=self.fixed_pos_embed)
-        return torch.cat([tokens[:, 0], tokens[:, 1:].mean(dim=1)], dim=-1)
+        return torch.cat([pooled_feature(encoder.forward_tokens(image, pos_embed=getattr(self, f"fixed_pos_embed_{i}")))
+                          for i, encoder in enumerate(self.encoders)], dim=-1)
 
 
 class ScorerTrajGraph(nn.Module):
     """image_feature [1, Fs], trajectories [N, 8, 3] -> components [N, 6] (sigmoid; nc, dac, ddc, ttc, ep, comf).
 
-    Holds the whole scorer but reads only its trajectory MLP and heads; the exporter drops the unused
+    Holds the whole scorer but reads only its trajectory MLPs and heads; the exporter drops the unused
     image-encoder weights (checked by the bundle's parameter table)."""
 
     def __init__(self, model: AdaptiveWAM):

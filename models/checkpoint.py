@@ -250,6 +250,9 @@ def check_rebase(path: str | os.PathLike, preset_name: str, part: str = "head") 
         target = preset(preset_name)
     except ValueError as exc:  # an unknown preset, named with the known ones
         raise CheckpointError(str(exc)) from None
+    if part == "scorer.ep_form" and target.scorer.ep_form == "blend":
+        raise CheckpointError(f"preset '{preset_name}' reads EP as a blend of two scorers: compose it with "
+                              "`awam blend --logit CKPT --ratio CKPT`, it is not refit")
     old_cfg = read_header(path)[0]
     old_base = overlay_base(path, None)
     seed = parse_random_init(old_base)[1] if old_base else 0
@@ -279,15 +282,17 @@ def rebase_checkpoint(path: str | os.PathLike, preset_name: str,
 
     part "head", e.g. a tiny world model onto "tiny-road" before its heads are trained: every tensor outside
     `heads.*` is copied (the world model, a trained scorer); the heads are the new base's random init.
-    part "scorer.ep_form" (`awam train --stage scorer --preset`): every tensor is copied, and when the form
-    changes the EP head's output layer restarts at zero (`TrajectoryScorer.restart_ep_head`), since its
-    output means something else."""
+    part "scorer.ep_form" (`awam train --stage scorer --preset`): every tensor is copied but a blend's ratio
+    branch (scorer.ratio_branch.*: the blend's logit reading is what carries on), and when the EP head's output
+    changes meaning (to or from the ratio form) its output layer restarts at zero
+    (`TrajectoryScorer.restart_ep_head`). A blend-form preset is refused: a blend is composed (`awam blend`)."""
     base = check_rebase(path, preset_name, part)
     old_cfg, table = read_header(path)[:2]
-    carried = sorted(k for k in table if part != "head" or not k.startswith("heads."))
+    dropped = "heads." if part == "head" else "scorer.ratio_branch."
+    carried = sorted(k for k in table if not k.startswith(dropped))
     model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)
     state = load_checkpoint(path).state_dict()
     model.load_state_dict({k: state[k] for k in carried}, strict=False)
-    if old_cfg.scorer.ep_form != model.cfg.scorer.ep_form:
+    if (old_cfg.scorer.ep_form == "ratio") != (model.cfg.scorer.ep_form == "ratio"):
         model.scorer.restart_ep_head()
     return model.eval(), base, carried

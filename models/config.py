@@ -199,7 +199,7 @@ class HeadConfig:
 HEAD_TARGETS = ("absolute", "cv-residual", "ego-mlp-residual", "road-mlp-residual")
 HEAD_PREDICTIONS = ("eps", "sample")
 PLAN_FITS = ("none", "kinematic-cubic")
-SCORER_EP_FORMS = ("logit", "ratio")
+SCORER_EP_FORMS = ("logit", "ratio", "blend")
 
 
 @dataclass(frozen=True)
@@ -228,7 +228,10 @@ class ScorerConfig:
     EP = min(1, p / ref), with p the plan's forward progress (its last pose's x, m) and ref the reference's
     progress that the head predicts as a correction to the plan's own start speed; the inputs (the image
     feature and the plan) and the modules are the same (models/default/experiments.md, "The scorer's EP
-    as NAVSIM's ratio")."""
+    as NAVSIM's ratio"). "blend": the mean of both readings, the logit one from the scorer's own EP head and
+    the ratio one from a branch of its own (a second image encoder, trajectory MLP and EP head, taken from a
+    ratio-form scorer by `awam blend`; models/scorer.py RatioEPBranch); the image feature is then both
+    encoders' features side by side."""
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
@@ -424,7 +427,17 @@ def tiny_road_ep_ratio() -> AWAMConfig:
                                scorer=dataclasses.replace(base.scorer, ep_form="ratio"))
 
 
+def tiny_road_ep_blend() -> AWAMConfig:
+    """tiny-road with the scorer's EP the mean of its logit reading and a ratio-form branch's (scorer.ep_form
+    "blend"). The branch is built last, so every other random-init tensor of a seed is tiny-road's; its
+    checkpoints are composed (`awam blend`), not trained."""
+    base = tiny_road()
+    return dataclasses.replace(base, name="tiny-road-ep-blend",
+                               scorer=dataclasses.replace(base.scorer, ep_form="blend"))
+
+
 PRESETS = {"tiny": tiny, "tiny-road": tiny_road, "tiny-road-ep-ratio": tiny_road_ep_ratio,
+           "tiny-road-ep-blend": tiny_road_ep_blend,
            "wan2.2-ti2v-5b": wan22_ti2v_5b, "wan2.2-ti2v-5b-standin": wan22_real_width}
 
 

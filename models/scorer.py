@@ -6,7 +6,8 @@ interpolated ONCE for the fixed scorer resolution by the hub rule (bicubic, no a
 (grid + interpolate_offset) / native_grid), so an exported image graph contains no Resize.
 
 Image feature (the choice, documented): concat[normed CLS token, mean of the normed patch tokens], width
-2 * embed_dim, the input of DINOv2's own linear evaluation heads. The image part runs once per frame; the
+2 * embed_dim, the input of DINOv2's own linear evaluation heads (twice that, two encoders side by side, in
+the blend EP form). The image part runs once per frame; the
 trajectory part is cheap and batched over candidate trajectories.
 """
 from __future__ import annotations
@@ -161,6 +162,48 @@ class DinoV2Encoder(nn.Module):
         return self.forward_tokens(image)[:, 0]
 
 
+def pooled_feature(tokens: torch.Tensor) -> torch.Tensor:
+    """Normed tokens [B, 1 + P, d] -> the image feature [B, 2d] = [CLS, mean patch token]."""
+    return torch.cat([tokens[:, 0], tokens[:, 1:].mean(dim=1)], dim=-1)
+
+
+def trajectory_mlp(cfg: AWAMConfig) -> nn.Sequential:
+    """The normalised, flattened plan [.., horizon * action_dim] -> its embedding [.., traj_hidden]."""
+    sc, hc = cfg.scorer, cfg.head
+    return nn.Sequential(nn.Linear(hc.horizon * hc.action_dim, sc.traj_hidden), nn.GELU(),
+                         nn.Linear(sc.traj_hidden, sc.traj_hidden))
+
+
+def component_head(cfg: AWAMConfig) -> nn.Sequential:
+    """concat[image feature, plan embedding] [.., 2 embed_dim + traj_hidden] -> one output [.., 1]."""
+    sc = cfg.scorer
+    return nn.Sequential(nn.Linear(2 * sc.embed_dim + sc.traj_hidden, sc.head_hidden), nn.GELU(),
+                         nn.Linear(sc.head_hidden, 1))
+
+
+class RatioEPBranch(nn.Module):
+    """The blend form's ratio reading of EP: a ratio-form scorer's image encoder, trajectory MLP and EP head,
+    with its keys encoder.*, traj_mlp.* and ep_head.* (that scorer's encoder.*, traj_mlp.*, heads.ep.*)."""
+
+    def __init__(self, cfg: AWAMConfig):
+        super().__init__()
+        self.encoder = DinoV2Encoder(cfg.scorer)
+        self.traj_mlp = trajectory_mlp(cfg)
+        self.ep_head = component_head(cfg)
+
+    def ep_output(self, feature: torch.Tensor, normed_plans: torch.Tensor) -> torch.Tensor:
+        """The EP head's output [B, N] (ratio form: reference progress in REFERENCE_SCALE_M units over the
+        plan's own T v) for this branch's image feature [B, 2 embed_dim] and normalised plans [B, N, 24]."""
+        n = normed_plans.shape[1]
+        joint = torch.cat([feature[:, None, :].expand(-1, n, -1), self.traj_mlp(normed_plans)], dim=-1)
+        return self.ep_head(joint)[..., 0]
+
+
+BLEND_RATIO_WEIGHT = 0.5
+"""The blend form's weight on the ratio reading of EP (1 minus it on the logit reading): the plain mean, the
+rule fixed before its gate on selection val 0-299 (models/default/experiments.md); not tuned."""
+
+
 class TrajectoryScorer(nn.Module):
     """S_phi(I, tau) -> six component logits (order models.config.COMPONENTS); no ego state or command.
 
@@ -172,6 +215,10 @@ class TrajectoryScorer(nn.Module):
     progress ref = T v + REFERENCE_SCALE_M o (m), v = x_1 / dt the plan's start speed from its first pose
     and T the horizon (s), and EP = min(1, max(x_T, 0) / ref) where ref > PROGRESS_THRESHOLD_M, else 1
     (NAVSIM's ratio with the plan's forward progress x_T, its last pose's x, for the route progress).
+
+    With `scorer.ep_form == "blend"` EP is (1 - w) sigmoid(o) + w ratio EP (w = BLEND_RATIO_WEIGHT), the
+    ratio EP read from `ratio_branch` (its own encoder, trajectory MLP and EP head); the image feature is
+    [this encoder's feature, the branch encoder's feature], width `image_feature_dim` = 2 x `feature_dim`.
     """
 
     def __init__(self, cfg: AWAMConfig):
@@ -179,35 +226,49 @@ class TrajectoryScorer(nn.Module):
         sc, hc = cfg.scorer, cfg.head
         self.encoder = DinoV2Encoder(sc)
         self.feature_dim = 2 * sc.embed_dim
-        traj_in = hc.horizon * hc.action_dim
-        self.traj_mlp = nn.Sequential(nn.Linear(traj_in, sc.traj_hidden), nn.GELU(),
-                                      nn.Linear(sc.traj_hidden, sc.traj_hidden))
-        self.heads = nn.ModuleDict({
-            name: nn.Sequential(nn.Linear(self.feature_dim + sc.traj_hidden, sc.head_hidden), nn.GELU(),
-                                nn.Linear(sc.head_hidden, 1))
-            for name in COMPONENTS})
+        self.traj_mlp = trajectory_mlp(cfg)
+        self.heads = nn.ModuleDict({name: component_head(cfg) for name in COMPONENTS})
+        self.ep_form = sc.ep_form
+        if self.ep_form == "blend":  # built last: every other random-init tensor is the logit form's
+            self.ratio_branch = RatioEPBranch(cfg)
+        self.image_feature_dim = self.feature_dim * len(self.image_encoders())
         self.register_buffer("norm_min", torch.tensor(hc.norm_min, dtype=torch.float32), persistent=False)
         self.register_buffer("norm_range", torch.tensor(hc.norm_range, dtype=torch.float32), persistent=False)
-        self.ep_form = sc.ep_form
         self.pose_interval_s = hc.pose_interval_s
         self.horizon_s = hc.horizon * hc.pose_interval_s
 
-    def image_feature(self, image: torch.Tensor) -> torch.Tensor:
-        """ImageNet-normalised RGB [B, 3, height, width] -> [B, 2 * embed_dim] = [CLS, mean patch token]."""
-        tokens = self.encoder.forward_tokens(image)
-        return torch.cat([tokens[:, 0], tokens[:, 1:].mean(dim=1)], dim=-1)
+    def image_encoders(self) -> list[DinoV2Encoder]:
+        """The encoders whose features the image feature holds, in order (two in the blend form)."""
+        return [self.encoder] + ([self.ratio_branch.encoder] if self.ep_form == "blend" else [])
+
+    def image_feature(self, image: torch.Tensor, pos_embeds=None) -> torch.Tensor:
+        """ImageNet-normalised RGB [B, 3, height, width] -> [B, image_feature_dim]: per encoder [CLS, mean
+        patch token]. `pos_embeds`: one fixed positional embedding per encoder (the export), else each
+        encoder's own interpolation."""
+        encoders = self.image_encoders()
+        pos_embeds = [None] * len(encoders) if pos_embeds is None else list(pos_embeds)
+        return torch.cat([pooled_feature(encoder.forward_tokens(image, pos))
+                          for encoder, pos in zip(encoders, pos_embeds, strict=True)], dim=-1)
+
+    def normed_plans(self, traj: torch.Tensor) -> torch.Tensor:
+        """Plans [B, N, 8, 3] -> min-max normalised and flattened [B, N, 24]."""
+        return (2 * (traj - self.norm_min) / self.norm_range - 1).flatten(-2)
+
+    def _check(self, feature: torch.Tensor, traj: torch.Tensor) -> None:
+        if (traj.dim() != 4 or feature.dim() != 2 or feature.shape[0] != traj.shape[0]
+                or feature.shape[1] != self.image_feature_dim):
+            raise ValueError(f"scorer: feature {tuple(feature.shape)} and traj {tuple(traj.shape)} must be "
+                             f"[B, {self.image_feature_dim}] and [B, N, 8, 3]")
 
     def score_logits(self, feature: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
-        """Logits [.., 6] for feature [B, F] and traj [B, N, 8, 3], or feature [1, F] / [F] and traj [N, 8, 3]."""
+        """Logits [.., 6] for feature [B, F] and traj [B, N, 8, 3], or feature [1, F] / [F] and traj [N, 8, 3]
+        (F = image_feature_dim; the heads read this encoder's part, the first feature_dim columns)."""
         if traj.dim() == 3:
-            feature = feature.reshape(1, -1)
-            return self.score_logits(feature, traj[None])[0]
-        if traj.dim() != 4 or feature.dim() != 2 or feature.shape[0] != traj.shape[0]:
-            raise ValueError(f"score_logits: feature {tuple(feature.shape)} and traj {tuple(traj.shape)} "
-                             "must be [B, F] and [B, N, 8, 3]")
-        b, n = traj.shape[:2]
-        x = (2 * (traj - self.norm_min) / self.norm_range - 1).reshape(b, n, -1)
-        joint = torch.cat([feature[:, None, :].expand(-1, n, -1), self.traj_mlp(x)], dim=-1)
+            return self.score_logits(feature.reshape(1, -1), traj[None])[0]
+        self._check(feature, traj)
+        n = traj.shape[1]
+        own = feature[:, :self.feature_dim]
+        joint = torch.cat([own[:, None, :].expand(-1, n, -1), self.traj_mlp(self.normed_plans(traj))], dim=-1)
         return torch.cat([head(joint) for head in self.heads.values()], dim=-1)
 
     def reference_progress(self, ep_output: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
@@ -230,13 +291,21 @@ class TrajectoryScorer(nn.Module):
         self.heads["ep"][-1].bias.zero_()
 
     def components(self, feature: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
-        """Predicted nc, dac, ddc, ttc, ep, comf in [0, 1]: sigmoid(score_logits), the EP slot in the ratio
-        form read by `ratio_ep` instead. Shapes as `score_logits`."""
+        """Predicted nc, dac, ddc, ttc, ep, comf in [0, 1]: sigmoid(score_logits), the EP slot read by
+        `ratio_ep` in the ratio form and blended with the branch's ratio EP in the blend form. Shapes as
+        `score_logits`."""
+        if traj.dim() == 3:
+            return self.components(feature.reshape(1, -1), traj[None])[0]
         out = self.score_logits(feature, traj)
         probs = torch.sigmoid(out)
-        if self.ep_form != "ratio":
+        if self.ep_form == "logit":
             return probs
-        ep = self.ratio_ep(self.reference_progress(out[..., EP_INDEX], traj), traj)
+        if self.ep_form == "ratio":
+            ep = self.ratio_ep(self.reference_progress(out[..., EP_INDEX], traj), traj)
+        else:
+            branch = self.ratio_branch.ep_output(feature[:, self.feature_dim:], self.normed_plans(traj))
+            ratio = self.ratio_ep(self.reference_progress(branch, traj), traj)
+            ep = (1 - BLEND_RATIO_WEIGHT) * probs[..., EP_INDEX] + BLEND_RATIO_WEIGHT * ratio
         return torch.cat([probs[..., :EP_INDEX], ep[..., None], probs[..., EP_INDEX + 1:]], dim=-1)
 
 

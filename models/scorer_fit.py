@@ -20,7 +20,9 @@ Resumable in both modes (`refit_scorer`'s state_file).
 
 A scorer whose config reads EP as NAVSIM's ratio (`scorer.ep_form == "ratio"`, models/scorer.py) is refit on
 `refit_loss`: the other five components' BCE plus the EP head's reference progress regressed on each scene's
-PDM-Closed progress (`reference_targets`).
+PDM-Closed progress (`reference_targets`). A blend-form scorer (`scorer.ep_form == "blend"`) refits its logit
+reading (encoder, trajectory MLP, heads) on the logit form's loss; its ratio branch stays as `awam blend` composed
+it.
 """
 from __future__ import annotations
 
@@ -136,7 +138,7 @@ def refit_scorer(model, scenes, steps: int, seed: int, progress=None, *, train_e
             return round(float(refit_loss(scorer, logits, traj, target, reference)), 5)
 
     params = {f"scorer.{name}": p for name, p in scorer.named_parameters()
-              if train_encoder or not name.startswith("encoder.")}
+              if (train_encoder or not name.startswith("encoder.")) and not name.startswith("ratio_branch.")}
     vit = [p for name, p in params.items() if name.startswith("scorer.encoder.")]
     trajectory_part = [p for name, p in params.items() if not name.startswith("scorer.encoder.")]
     groups = [{"params": trajectory_part}] + ([{"params": vit}] if vit else [])  # lr_fn's order

@@ -372,7 +372,7 @@ class ScorerObjective(nn.Module):
 
     def __init__(self, scorer: nn.Module, weight: torch.Tensor | None = None):
         super().__init__()
-        if getattr(scorer, "ep_form", "logit") != "logit":
+        if getattr(scorer, "ep_form", "logit") == "ratio":  # a blend's score_logits are its logit reading's
             raise ValueError(f"the joint scorer objective trains the logit-form EP only (scorer.ep_form "
                              f"{scorer.ep_form!r}); refit that scorer with `awam train --stage scorer`")
         self.scorer = scorer

@@ -232,3 +232,91 @@ def test_ratio_preset_shares_tiny_roads_random_base_and_the_joint_objective_refu
     assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(ValueError, match="logit-form EP only"):
         ScorerObjective(TrajectoryScorer(tiny_road_ep_ratio()))
+
+
+def _blend_parts(seed: int):
+    """A blend-form scorer and the logit- and ratio-form scorers it is made of (random weights of `seed`)."""
+    from models.config import tiny_road, tiny_road_ep_blend, tiny_road_ep_ratio
+    from models.scorer_blend import branch_tensors
+
+    torch.manual_seed(seed)
+    logit, ratio = TrajectoryScorer(tiny_road()).eval(), TrajectoryScorer(tiny_road_ep_ratio()).eval()
+    blend = TrajectoryScorer(tiny_road_ep_blend()).eval()
+    prefixed = branch_tensors({"scorer." + k: v for k, v in ratio.state_dict().items()})
+    branch = {k[len("scorer."):]: v for k, v in prefixed.items()}
+    missing, unexpected = blend.load_state_dict({**logit.state_dict(), **branch}, strict=False)
+    assert not missing and not unexpected
+    return blend, logit, ratio
+
+
+def test_blend_form_means_the_logit_ep_and_the_branch_ratio_ep():
+    """scorer.ep_form "blend": the image feature is [own encoder's, the branch encoder's]; NC, DAC, DDC, TTC and
+    comfort are the logit scorer's, EP the mean of its EP and the ratio scorer's (read from the branch's half of
+    the feature); a feature of the wrong width is refused."""
+    from models.scorer import BLEND_RATIO_WEIGHT, EP_INDEX
+
+    blend, logit, ratio = _blend_parts(6)
+    assert BLEND_RATIO_WEIGHT == 0.5 and blend.image_feature_dim == 2 * blend.feature_dim
+    image = torch.randn(2, 3, blend.encoder.cfg.height, blend.encoder.cfg.width)
+    plans = torch.stack([_constant_speed_plans([0.0, 3.0, 9.0, 18.0])] * 2)
+    plans[1, :, 4:, 0] *= 0.8
+    with torch.no_grad():
+        feature = blend.image_feature(image)
+        f_logit, f_ratio = logit.image_feature(image), ratio.image_feature(image)
+        torch.testing.assert_close(feature, torch.cat([f_logit, f_ratio], dim=-1), rtol=0, atol=0)
+        comps = blend.components(feature, plans)
+        want_logit, want_ratio = logit.components(f_logit, plans), ratio.components(f_ratio, plans)
+        keep = [i for i in range(6) if i != EP_INDEX]
+        torch.testing.assert_close(comps[..., keep], want_logit[..., keep])
+        torch.testing.assert_close(comps[..., EP_INDEX], 0.5 * want_logit[..., EP_INDEX] + 0.5 * want_ratio[..., EP_INDEX])
+        torch.testing.assert_close(blend.components(feature[1], plans[1]), comps[1])
+        torch.testing.assert_close(blend.score_logits(feature, plans), logit.score_logits(f_logit, plans))
+    with pytest.raises(ValueError, match=f"\\[B, {blend.image_feature_dim}\\]"):
+        blend.components(f_logit, plans)
+
+
+def test_blend_preset_keeps_tiny_roads_random_draws_and_refuses_a_rebase_onto_it():
+    """tiny-road-ep-blend builds its ratio branch last: every tiny-road random-init tensor of a seed is the same,
+    so a tiny-road checkpoint's tensors carry over; a scorer-stage rebase onto the blend form is refused (a
+    blend is composed), and the joint objective takes a blend (its logits are the logit reading's)."""
+    from models.checkpoint import CheckpointError, check_rebase, random_init_model
+    from models.train import ScorerObjective
+
+    a, b = random_init_model("tiny-road", 0).state_dict(), random_init_model("tiny-road-ep-blend", 0)
+    state = b.state_dict()
+    assert list(state)[:len(a)] == list(a) and all(torch.equal(a[k], state[k]) for k in a)
+    assert set(state) - set(a) and all(k.startswith("scorer.ratio_branch.") for k in set(state) - set(a))
+    with pytest.raises(CheckpointError, match="awam blend"):
+        check_rebase(Path(__file__).parents[1] / "models/default/tiny-default.safetensors", "tiny-road-ep-blend",
+                     "scorer.ep_form")
+    ScorerObjective(b.scorer)
+
+
+def test_blend_scorer_graphs_match_pytorch_in_onnxruntime(tmp_path):
+    """The blend's two encoders run in the scorer_image graph (one feature, both halves) and its branch in the
+    scorer_traj graph: onnxruntime gives PyTorch's feature and components."""
+    import onnxruntime as ort
+
+    from export.graphs import ScorerImageGraph, ScorerTrajGraph
+    from export.onnx_export import export_graph
+
+    blend = _blend_parts(7)[0]
+    holder = torch.nn.Module()
+    holder.scorer = blend
+    image = torch.randn(1, 3, blend.encoder.cfg.height, blend.encoder.cfg.width)
+    with torch.no_grad():
+        feature = blend.image_feature(image)
+    plans = _constant_speed_plans([0.0, 0.5, 6.0, 14.0, 25.0])
+    plans[3, 4:, 0] *= 0.7
+    export_graph(ScorerImageGraph(holder), {"image": image}, ["image_feature"], tmp_path / "i.onnx")
+    export_graph(ScorerTrajGraph(holder), {"image_feature": feature, "trajectories": plans}, ["components"],
+                 tmp_path / "t.onnx", dynamic_dims={"trajectories": {0: "N"}, "components": {0: "N"}})
+    opts = {"providers": ["CPUExecutionProvider"]}
+    (got_feature,) = ort.InferenceSession(str(tmp_path / "i.onnx"), **opts).run(None, {"image": image.numpy()})
+    np.testing.assert_allclose(got_feature, feature.numpy(), rtol=1e-4, atol=1e-5)
+    session = ort.InferenceSession(str(tmp_path / "t.onnx"), **opts)
+    for n in (5, 2):
+        (got,) = session.run(None, {"image_feature": feature.numpy(), "trajectories": plans[:n].numpy()})
+        with torch.no_grad():
+            want = blend.components(feature, plans[:n]).numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
