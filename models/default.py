@@ -1,4 +1,5 @@
-"""Where the committed default model lives (an overlay checkpoint on random-init:tiny-road:0, models/default/)."""
+"""Where the committed default model lives (an overlay checkpoint on random-init:tiny-road-ep-blend:0,
+models/default/)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,5 +18,6 @@ def default_record_path() -> Path:
     """models/default/training.json: command, data, steps, val metrics and date of the heads stage of the
     default checkpoint (preset tiny-road, on the world model of world-model.json). The stages after it keep
     their own records beside it: the two RL runs grpo.json and grpo-2.json (400 steps each, the second from
-    the first's output), and the last scorer refit, its ViT trained, scorer-vit.json."""
+    the first's output), the scorer refit with its ViT trained, scorer-vit.json, a ratio-form refit of that
+    checkpoint, scorer-ratio.json, and the composition of the two scorers (`awam blend`), blend.json."""
     return Path(__file__).resolve().parent / "default" / DEFAULT_RECORD_NAME

@@ -163,14 +163,15 @@ def test_committed_default_checkpoint_loads_and_is_small():
     assert path.is_file(), f"{path} is missing"
     assert path.stat().st_size < 48 * 2**20  # a few tens of MB at most in the repository
     _, table, metadata = read_header_metadata(path)
-    assert metadata["base"] == "random-init:tiny-road:0"  # heads with the camera-informed road prior
+    # tiny-road (heads with the camera-informed road prior) with the scorer's two EP readings blended
+    assert metadata["base"] == "random-init:tiny-road-ep-blend:0"
     model = load_checkpoint(path)
-    assert model.cfg.name == "tiny-road" and set(table) <= set(model.state_dict())
+    assert model.cfg.name == "tiny-road-ep-blend" and set(table) <= set(model.state_dict())
     # the trained world model (backbone, text and image encoders) and the planner trained on it
     for prefix in ("backbone.blocks.29.", "text_encoder.", "image_encoder.decoder.", "heads.5.", "scorer.heads."):
         assert any(k.startswith(prefix) for k in table), prefix
     record = json.loads(default_record_path().read_text(encoding="utf-8"))
-    assert record["stage"] == "heads" and record["base"] == metadata["base"] and record["preset"] == "tiny-road"
+    assert record["stage"] == "heads" and record["base"] == "random-init:tiny-road:0" and record["preset"] == "tiny-road"
     assert set(record["val_metrics"]["per_exit"]) == {f"exit {l}" for l in model.cfg.exits}
     # the world model's stages, the decoder fine-tune last (their own record)
     world = json.loads((path.parent / "world-model.json").read_text(encoding="utf-8"))
@@ -186,7 +187,16 @@ def test_committed_default_checkpoint_loads_and_is_small():
     vit = json.loads((path.parent / "scorer-vit.json").read_text(encoding="utf-8"))
     assert vit["stage"] == "scorer" and vit["scorer"]["train_encoder"] and vit["scorer"]["steps"] == 3000
     assert any(k.startswith("scorer.encoder.blocks.") for k in table)
-    assert rl[1]["checkpoint_bytes"] == vit["checkpoint_bytes"] == path.stat().st_size
+    assert rl[1]["checkpoint_bytes"] == vit["checkpoint_bytes"]
+    # then a ratio-form refit of that file (its own ViT), and the two scorers composed by `awam blend`: the
+    # branch holds the ratio refit's ViT, trajectory MLP and EP head
+    ratio = json.loads((path.parent / "scorer-ratio.json").read_text(encoding="utf-8"))
+    assert ratio["stage"] == "scorer" and ratio["preset"] == "tiny-road-ep-ratio" and ratio["scorer"]["ep_form"] == "ratio"
+    assert ratio["scorer"]["train_encoder"] and ratio["scorer"]["steps"] == 1500
+    blend = json.loads((path.parent / "blend.json").read_text(encoding="utf-8"))
+    assert blend["stage"] == "blend" and blend["base"] == metadata["base"] and blend["blend_ratio_weight"] == 0.5
+    assert blend["checkpoint_bytes"] == path.stat().st_size
+    assert any(k.startswith("scorer.ratio_branch.encoder.blocks.") for k in table)
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path):
@@ -420,8 +430,8 @@ def test_scorer_stage_with_preset_refits_the_scorer_in_the_ratio_ep_form(tmp_pat
     assert read_header_metadata(out)[0].scorer.ep_form == "ratio"
     assert overlay_base(out, None) == "random-init:tiny-road-ep-ratio:0"
     before, after = load_file(str(init)), load_file(str(out))
-    assert set(after) == set(before)
-    moved = sorted(k for k in before if not torch.equal(before[k], after[k]))
+    assert set(after) == {k for k in before if not k.startswith("scorer.ratio_branch.")}  # a blend's branch stays behind
+    moved = sorted(k for k in after if not torch.equal(before[k], after[k]))
     assert moved and all(k.startswith("scorer.") for k in moved) and "scorer.heads.ep.2.weight" in moved
     record = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
     assert record["preset"] == "tiny-road-ep-ratio" and record["scorer"]["ep_form"] == "ratio"
