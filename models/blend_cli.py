@@ -6,7 +6,6 @@ checkpoint; beside it, OUT.json records the command, the preset and both sources
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -28,11 +27,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _source(path: str) -> dict:
     """A checkpoint the blend was made from: its path and the sha256 of the file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return {"path": str(path), "sha256": digest.hexdigest()}
+    from export.onnx_export import file_sha256
+
+    return {"path": str(path), "sha256": file_sha256(Path(path))}
 
 
 def run(args: argparse.Namespace) -> int:
