@@ -19,7 +19,6 @@ import torch.nn as nn
 
 from models.awam import AdaptiveWAM
 from models.config import AWAMConfig
-from models.scorer import pooled_feature
 from runtime.manifest import GRAPH_IO  # graph kind -> (input names, output names): the runtime's contract
 
 DYNAMIC_DIMS: dict[str, dict[str, dict[int, str]]] = {
@@ -119,18 +118,19 @@ class HeadGraph(nn.Module):
 class ScorerImageGraph(nn.Module):
     """image [1, 3, Hs, Ws] ImageNet-normalised -> image_feature [1, Fs] = per scorer image encoder [CLS, mean
     patch token] (two encoders side by side in the blend EP form). Each encoder's positional embedding is
-    interpolated once here and held as a constant, so the graph has no Resize."""
+    interpolated once here and held as a constant, so the graph has no Resize. Holds the whole scorer but
+    reads only its encoders; the exporter drops the trajectory weights."""
 
     def __init__(self, model: AdaptiveWAM):
         super().__init__()
-        self.encoders = nn.ModuleList(model.scorer.image_encoders())
+        self.scorer = model.scorer
         with torch.no_grad():
-            for i, encoder in enumerate(self.encoders):
+            for i, encoder in enumerate(self.scorer.image_encoders()):
                 self.register_buffer(f"fixed_pos_embed_{i}", encoder.fixed_pos_embed().detach().clone())
 
     def forward(self, image):
-        return torch.cat([pooled_feature(encoder.forward_tokens(image, pos_embed=getattr(self, f"fixed_pos_embed_{i}")))
-                          for i, encoder in enumerate(self.encoders)], dim=-1)
+        pos = [getattr(self, f"fixed_pos_embed_{i}") for i in range(len(self.scorer.image_encoders()))]
+        return self.scorer.image_feature(image, pos_embeds=pos)
 
 
 class ScorerTrajGraph(nn.Module):

@@ -261,13 +261,20 @@ def check_rebase(path: str | os.PathLike, preset_name: str, part: str = "head") 
     else:
         same = dataclasses.replace(target, name=old_cfg.name,
                                    scorer=dataclasses.replace(target.scorer, ep_form=old_cfg.scorer.ep_form))
-    if same != old_cfg:
-        fields = [f.name for f in dataclasses.fields(old_cfg)
-                  if getattr(same, f.name) != getattr(old_cfg, f.name)]
-        raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
-                              f"('{old_cfg.name}') in {', '.join(fields)}, not only in {part}; it cannot carry "
-                              "the checkpoint's tensors")
+    refuse_other_config(path, preset_name, old_cfg, same, part)
     return f"{RANDOM_INIT_PREFIX}{preset_name}:{seed}"
+
+
+def refuse_other_config(path, preset_name: str, cfg: AWAMConfig, same: AWAMConfig, part: str) -> None:
+    """Raise CheckpointError naming the fields where `same` (the preset's config with `part` and the name
+    taken from the checkpoint's `cfg`) differs from `cfg`: the preset cannot carry the checkpoint's tensors."""
+    import dataclasses
+
+    if same != cfg:
+        fields = [f.name for f in dataclasses.fields(cfg) if getattr(same, f.name) != getattr(cfg, f.name)]
+        raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
+                              f"('{cfg.name}') in {', '.join(fields)}, not only in {part}; it cannot carry "
+                              "the checkpoint's tensors")
 
 
 REBASE_PARTS = ("head", "scorer.ep_form")

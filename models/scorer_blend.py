@@ -20,7 +20,7 @@ import torch
 
 from models.awam import AdaptiveWAM
 from models.checkpoint import (RANDOM_INIT_PREFIX, CheckpointError, _listing, load_checkpoint, overlay_base,
-                               parse_random_init, random_init_model, read_header)
+                               parse_random_init, random_init_model, read_header, refuse_other_config)
 from models.config import preset
 
 BRANCH_KEYS = {"scorer.encoder.": "scorer.ratio_branch.encoder.",
@@ -45,10 +45,7 @@ def _check_form(path: Path, preset_name: str, form: str):
     if target.scorer.ep_form != "blend":
         raise CheckpointError(f"preset '{preset_name}' reads EP in the {target.scorer.ep_form!r} form, not 'blend'")
     same = dataclasses.replace(target, name=cfg.name, scorer=dataclasses.replace(target.scorer, ep_form=form))
-    if same != cfg:
-        fields = [f.name for f in dataclasses.fields(cfg) if getattr(same, f.name) != getattr(cfg, f.name)]
-        raise CheckpointError(f"{path}: preset '{preset_name}' differs from the checkpoint's config "
-                              f"('{cfg.name}') in {', '.join(fields)}, not only in scorer.ep_form")
+    refuse_other_config(path, preset_name, cfg, same, "scorer.ep_form")
 
 
 def blend_checkpoints(logit_path: str | os.PathLike, ratio_path: str | os.PathLike,

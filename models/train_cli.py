@@ -69,9 +69,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="--stage heads: carry --init onto the random-init base of this preset before training "
                              "its heads, e.g. tiny-road (the road-prior heads) for a tiny world model; the preset "
                              "may differ from --init's config in its head only; --init's heads are not carried. "
-                             "--stage scorer: carry all of --init onto a preset that reads the scorer's EP in "
-                             "another form (scorer.ep_form, e.g. tiny-road-ep-ratio) and refit the scorer in it; "
-                             "the EP head's output layer restarts at zero")
+                             "--stage scorer: carry --init (a blend's ratio branch excepted) onto a preset that "
+                             "reads the scorer's EP in another form (scorer.ep_form, e.g. tiny-road-ep-ratio) and "
+                             "refit the scorer in it; the EP head's output layer restarts at zero when its output "
+                             "changes meaning (to or from the ratio form)")
     parser.add_argument("--feature-cache", metavar="DIR", default=None,
                         help="keep the frozen per-scene features here (reused when the scenes match)")
     parser.add_argument("--plan-seed", type=int, default=0, metavar="S",
