@@ -201,7 +201,8 @@ class RatioEPBranch(nn.Module):
 
 BLEND_RATIO_WEIGHT = 0.5
 """The blend form's weight on the ratio reading of EP (1 minus it on the logit reading): the plain mean, the
-rule fixed before its gate on selection val 0-299 (models/default/experiments.md); not tuned."""
+rule fixed before its gate on selection val 0-299 (models/default/experiments.md); a sweep of 0.25-1.0 after
+the adoption found no better weight ("The blend's weight on the ratio reading")."""
 
 
 class TrajectoryScorer(nn.Module):
