@@ -294,7 +294,7 @@ def rebase_checkpoint(path: str | os.PathLike, preset_name: str,
     changes meaning (to or from the ratio form) its output layer restarts at zero
     (`TrajectoryScorer.restart_ep_head`). A blend-form preset is refused: a blend is composed (`awam blend`)."""
     base = check_rebase(path, preset_name, part)
-    old_cfg, table = read_header(path)[:2]
+    old_cfg, table = read_header(path)
     dropped = "heads." if part == "head" else "scorer.ratio_branch."
     carried = sorted(k for k in table if not k.startswith(dropped))
     model = random_init_model(*parse_random_init(base))  # built only once the configs agree (a 5B preset is 20 GB)

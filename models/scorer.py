@@ -267,9 +267,13 @@ class TrajectoryScorer(nn.Module):
         if traj.dim() == 3:
             return self.score_logits(feature.reshape(1, -1), traj[None])[0]
         self._check(feature, traj)
-        n = traj.shape[1]
+        return self._logits(feature, self.normed_plans(traj))
+
+    def _logits(self, feature: torch.Tensor, normed_plans: torch.Tensor) -> torch.Tensor:
+        """`score_logits` of checked inputs, the plans already normalised [B, N, 24]."""
+        n = normed_plans.shape[1]
         own = feature[:, :self.feature_dim]
-        joint = torch.cat([own[:, None, :].expand(-1, n, -1), self.traj_mlp(self.normed_plans(traj))], dim=-1)
+        joint = torch.cat([own[:, None, :].expand(-1, n, -1), self.traj_mlp(normed_plans)], dim=-1)
         return torch.cat([head(joint) for head in self.heads.values()], dim=-1)
 
     def reference_progress(self, ep_output: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
@@ -297,14 +301,16 @@ class TrajectoryScorer(nn.Module):
         `score_logits`."""
         if traj.dim() == 3:
             return self.components(feature.reshape(1, -1), traj[None])[0]
-        out = self.score_logits(feature, traj)
+        self._check(feature, traj)
+        normed = self.normed_plans(traj)  # once: the blend's branch reads it too (the scorer_traj graph)
+        out = self._logits(feature, normed)
         probs = torch.sigmoid(out)
         if self.ep_form == "logit":
             return probs
         if self.ep_form == "ratio":
             ep = self.ratio_ep(self.reference_progress(out[..., EP_INDEX], traj), traj)
         else:
-            branch = self.ratio_branch.ep_output(feature[:, self.feature_dim:], self.normed_plans(traj))
+            branch = self.ratio_branch.ep_output(feature[:, self.feature_dim:], normed)
             ratio = self.ratio_ep(self.reference_progress(branch, traj), traj)
             ep = (1 - BLEND_RATIO_WEIGHT) * probs[..., EP_INDEX] + BLEND_RATIO_WEIGHT * ratio
         return torch.cat([probs[..., :EP_INDEX], ep[..., None], probs[..., EP_INDEX + 1:]], dim=-1)
